@@ -1,0 +1,162 @@
+//! Small dense helpers over faer: a Cholesky with adaptive jitter, and the reverse-mode
+//! rule through it.
+
+use faer::linalg::triangular_solve as ts;
+use faer::{Accum, Mat, MatRef, Par, Side};
+
+use crate::ModelError;
+
+/// Result of [`cholesky_jittered`]: the lower factor and the jitter that was needed.
+pub struct Cholesky {
+    /// Lower-triangular `L` with `A + jitter·I = L Lᵀ` (upper part is zero).
+    pub l: Mat<f64>,
+    /// The diagonal jitter actually added (≥ the requested base).
+    pub jitter: f64,
+}
+
+/// Factor `A + jitter·I`, starting at `base_jitter` and multiplying it by 10 up to
+/// `max_jitter` until the factorization succeeds (GPyTorch's `psd_safe_cholesky` policy;
+/// the jitter used is reported so a fit report can show it).
+pub fn cholesky_jittered(
+    a: MatRef<'_, f64>,
+    base_jitter: f64,
+    max_jitter: f64,
+) -> Result<Cholesky, ModelError> {
+    let n = a.nrows();
+    let mut jitter = base_jitter;
+    let mut last_index = 0;
+    loop {
+        let mut m = a.to_owned();
+        for i in 0..n {
+            m[(i, i)] += jitter;
+        }
+        match m.llt(Side::Lower) {
+            Ok(llt) => {
+                let l = llt.L().to_owned();
+                if l.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
+                    return Ok(Cholesky { l, jitter });
+                }
+            }
+            Err(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }) => {
+                last_index = index;
+            }
+        }
+        if jitter >= max_jitter {
+            return Err(ModelError::NotPositiveDefinite { index: last_index, jitter_tried: jitter });
+        }
+        jitter = if jitter <= 0.0 { 1e-10 } else { jitter * 10.0 };
+    }
+}
+
+/// Solve `L X = B` in place (`L` lower triangular).
+pub fn solve_lower(l: MatRef<'_, f64>, b: &mut Mat<f64>) {
+    ts::solve_lower_triangular_in_place(l, b.as_mut(), Par::Seq);
+}
+
+/// Solve `Lᵀ X = B` in place (`L` lower triangular).
+pub fn solve_lower_transpose(l: MatRef<'_, f64>, b: &mut Mat<f64>) {
+    ts::solve_upper_triangular_in_place(l.transpose(), b.as_mut(), Par::Seq);
+}
+
+/// `dst = alpha·a·b` (or `dst += ...` with `add`), sequential: callers parallelize over
+/// latents instead, which suits these ~100×100 blocks better than splitting one GEMM.
+pub fn gemm(dst: &mut Mat<f64>, add: bool, a: MatRef<'_, f64>, b: MatRef<'_, f64>, alpha: f64) {
+    let acc = if add { Accum::Add } else { Accum::Replace };
+    faer::linalg::matmul::matmul(dst.as_mut(), acc, a, b, alpha, Par::Seq);
+}
+
+/// Reverse mode through `L = chol(A)`.
+///
+/// Given $\bar L$ (only its lower triangle is read), returns the symmetric $\bar A$ with
+/// $\bar A = \tfrac12 (S + S^\top)$, $S = L^{-\top}\, \Phi(L^\top \bar L)\, L^{-1}$, where
+/// $\Phi$ keeps the lower triangle and halves the diagonal (Murray, 2016, "Differentiation
+/// of the Cholesky decomposition", eq. 10). Cost: two triangular solves and one
+/// triangular product, $O(n^3)$.
+pub fn cholesky_backward(l: MatRef<'_, f64>, l_bar: MatRef<'_, f64>) -> Mat<f64> {
+    let n = l.nrows();
+    let mut lbar = Mat::<f64>::zeros(n, n);
+    for j in 0..n {
+        for i in j..n {
+            lbar[(i, j)] = l_bar[(i, j)];
+        }
+    }
+    let mut p = Mat::<f64>::zeros(n, n);
+    gemm(&mut p, false, l.transpose(), lbar.as_ref(), 1.0);
+    for j in 0..n {
+        p[(j, j)] *= 0.5;
+        for i in 0..j {
+            p[(i, j)] = 0.0;
+        }
+    }
+    // S = L^{-T} P L^{-1}: solve Lᵀ X = P, then S = X L^{-1} ⇔ Sᵀ = L^{-T} Xᵀ.
+    solve_lower_transpose(l, &mut p);
+    let mut st = p.transpose().to_owned();
+    solve_lower_transpose(l, &mut st);
+    let mut out = Mat::<f64>::zeros(n, n);
+    for j in 0..n {
+        for i in 0..n {
+            out[(i, j)] = 0.5 * (st[(i, j)] + st[(j, i)]);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_spd(n: usize, rng: &mut ChaCha8Rng) -> Mat<f64> {
+        let b = Mat::<f64>::from_fn(n, n, |_, _| rng.random::<f64>() - 0.5);
+        let mut a = Mat::<f64>::zeros(n, n);
+        gemm(&mut a, false, b.as_ref(), b.transpose(), 1.0);
+        for i in 0..n {
+            a[(i, i)] += 0.5;
+        }
+        a
+    }
+
+    #[test]
+    fn cholesky_backward_matches_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = 6;
+        let a = random_spd(n, &mut rng);
+        // f(A) = Σ W ∘ chol(A) for a random lower W.
+        let w = Mat::<f64>::from_fn(n, n, |i, j| if i >= j { rng.random::<f64>() - 0.5 } else { 0.0 });
+        let f = |a: &Mat<f64>| -> f64 {
+            let l = cholesky_jittered(a.as_ref(), 0.0, 0.0).unwrap().l;
+            (0..n).flat_map(|i| (0..n).map(move |j| (i, j))).map(|(i, j)| w[(i, j)] * l[(i, j)]).sum()
+        };
+        let l = cholesky_jittered(a.as_ref(), 0.0, 0.0).unwrap().l;
+        let g = cholesky_backward(l.as_ref(), w.as_ref());
+        let h = 1e-6;
+        for i in 0..n {
+            for j in 0..=i {
+                // Perturb the symmetric pair together: d f / d a_ij (i≠j) = 2 Ā_ij.
+                let mut ap = a.clone();
+                let mut am = a.clone();
+                ap[(i, j)] += h;
+                am[(i, j)] -= h;
+                if i != j {
+                    ap[(j, i)] += h;
+                    am[(j, i)] -= h;
+                }
+                let fd = (f(&ap) - f(&am)) / (2.0 * h);
+                let an = if i == j { g[(i, i)] } else { 2.0 * g[(i, j)] };
+                assert!((fd - an).abs() < 1e-7 * (1.0 + fd.abs()), "({i},{j}) fd {fd} an {an}");
+            }
+        }
+    }
+
+    #[test]
+    fn jitter_rescues_a_singular_matrix_and_is_reported() {
+        let n = 4;
+        let a = Mat::<f64>::from_fn(n, n, |_, _| 1.0); // rank one
+        let c = cholesky_jittered(a.as_ref(), 1e-10, 1e-2).unwrap();
+        assert!(c.jitter >= 1e-10);
+        let neg = Mat::<f64>::from_fn(n, n, |i, j| if i == j { -1.0 } else { 0.0 });
+        let err = cholesky_jittered(neg.as_ref(), 1e-8, 1e-4).err();
+        assert!(matches!(err, Some(ModelError::NotPositiveDefinite { .. })));
+    }
+}

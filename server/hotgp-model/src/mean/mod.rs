@@ -1,0 +1,1 @@
+//! Neural-network mean (placeholder until written).

@@ -1,0 +1,1 @@
+//! Sampling rules (placeholder until written).
