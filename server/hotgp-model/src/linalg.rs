@@ -2,7 +2,7 @@
 //! rule through it.
 
 use faer::linalg::triangular_solve as ts;
-use faer::{Accum, Mat, MatRef, Par, Side};
+use faer::{Accum, Mat, MatRef, Par};
 
 use crate::ModelError;
 
@@ -30,22 +30,37 @@ pub fn cholesky_jittered(
         for i in 0..n {
             m[(i, i)] += jitter;
         }
-        match m.llt(Side::Lower) {
-            Ok(llt) => {
-                let l = llt.L().to_owned();
-                if l.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
-                    return Ok(Cholesky { l, jitter });
+        match cholesky_seq(&mut m) {
+            Ok(()) => {
+                if m.col_iter().all(|c| c.iter().all(|v| v.is_finite())) {
+                    return Ok(Cholesky { l: m, jitter });
                 }
             }
-            Err(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }) => {
-                last_index = index;
-            }
+            Err(index) => last_index = index,
         }
         if jitter >= max_jitter {
             return Err(ModelError::NotPositiveDefinite { index: last_index, jitter_tried: jitter });
         }
         jitter = if jitter <= 0.0 { 1e-10 } else { jitter * 10.0 };
     }
+}
+
+/// In-place sequential Cholesky (lower factor; upper part zeroed). Sequential on purpose:
+/// faer's default global parallelism would split these ~100×100 factorizations across
+/// rayon tasks, which costs far more than it saves and fights our per-latent threads.
+fn cholesky_seq(m: &mut Mat<f64>) -> Result<(), usize> {
+    use faer::dyn_stack::{MemBuffer, MemStack};
+    use faer::linalg::cholesky::llt::factor as llt;
+    let n = m.nrows();
+    let mut mem = MemBuffer::new(llt::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default()));
+    llt::cholesky_in_place(m.as_mut(), Default::default(), Par::Seq, MemStack::new(&mut mem), Default::default())
+        .map_err(|llt::LltError::NonPositivePivot { index }| index)?;
+    for j in 0..n {
+        for i in 0..j {
+            m[(i, j)] = 0.0;
+        }
+    }
+    Ok(())
 }
 
 /// Solve `L X = B` in place (`L` lower triangular).

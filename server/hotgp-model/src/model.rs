@@ -1,1 +1,398 @@
-//! model
+//! The whole HOT-GP model: normalizers, the neural-network mean, the residual GP (or the
+//! MBPO ensemble in its place), prediction in raw units and rollouts under a rule.
+//!
+//! Fit order (one refit): z-score inputs `[s, a]` and targets `[s' − s, r]` over all the
+//! data; split 80/20; train the NN mean (warm start); take residuals
+//! `e = y − NN(x)` — by default on the **held-out** 20% (out-of-fold: the NN did not train
+//! on them, so their spread is the spread the model will meet on new inputs; the
+//! reference uses in-sample residuals, which are too small); z-score the residuals per
+//! output; fit the GP to a random subsample of them. Prediction maps everything back:
+//! with target scale $s_y$, residual shift/scale $e_m, s_e$:
+//! $\mu = m_y + s_y\odot(\mathrm{NN}(x) + e_m) + (s_y s_e)\odot\mu_{gp}$ and
+//! $\Sigma_{ij} = (s_y s_e)_i (s_y s_e)_j \Sigma_{gp,ij}$.
+
+use std::time::Instant;
+
+use faer::{Mat, MatRef};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::lmc::{GpConfig, GpFitReport, GpPredictor, ResidualGp};
+use crate::mean::{split_train_val, EnsembleConfig, EnsembleReport, GaussianEnsemble, GaussianMlp, MlpConfig, MlpReport};
+use crate::normalize::{check_finite, inputs, Normalizer, Transitions};
+use crate::sampling::{draw, hucrl_random_search, Rule};
+use crate::{ModelError, Prediction};
+
+/// Which model predicts transitions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    /// NN mean + LMC residual GP (HOT-GP and its GP baselines).
+    #[default]
+    Gp,
+    /// Probabilistic NN ensemble (MBPO and optimistic MBPO).
+    Ensemble,
+}
+
+/// Which residuals the GP is fit to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ResidualSource {
+    /// Residuals on the validation split, which the NN did not train on.
+    #[default]
+    HeldOut,
+    /// Residuals on the NN's own training split (the reference code).
+    InSample,
+}
+
+/// Everything that configures a model. Unknown keys are rejected.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    /// GP or ensemble.
+    pub kind: ModelKind,
+    /// The NN mean (GP kind).
+    pub mlp: MlpConfig,
+    /// The residual GP (GP kind).
+    pub gp: GpConfig,
+    /// The ensemble (ensemble kind).
+    pub ensemble: EnsembleConfig,
+    /// Where the GP's residuals come from.
+    pub residuals: ResidualSource,
+    /// Residuals the GP is fit to per refit (random subsample).
+    pub gp_subsample: usize,
+    /// Seed of every random choice in fitting (splits, init, minibatches).
+    pub seed: u64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            kind: ModelKind::Gp,
+            mlp: MlpConfig::default(),
+            gp: GpConfig::default(),
+            ensemble: EnsembleConfig::default(),
+            residuals: ResidualSource::HeldOut,
+            gp_subsample: 1000,
+            seed: 0,
+        }
+    }
+}
+
+/// State and action dimensions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Dims {
+    /// State dimension d.
+    pub state: usize,
+    /// Action dimension m.
+    pub action: usize,
+}
+
+impl Dims {
+    /// Input dimension D = d + m.
+    pub fn input(&self) -> usize {
+        self.state + self.action
+    }
+    /// Output dimension T = d + 1.
+    pub fn output(&self) -> usize {
+        self.state + 1
+    }
+}
+
+/// The NN part of a fit report.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MeanReport {
+    /// A single Gaussian MLP.
+    Mlp(MlpReport),
+    /// The ensemble.
+    Ensemble(EnsembleReport),
+}
+
+/// What one refit did.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FitReport {
+    /// Model version after this fit.
+    pub version: u64,
+    /// Transitions fit on.
+    pub num_transitions: usize,
+    /// Training / validation split sizes.
+    pub num_train: usize,
+    /// Validation split size.
+    pub num_val: usize,
+    /// The NN stage.
+    pub mean: MeanReport,
+    /// The GP stage (GP kind only).
+    pub gp: Option<GpFitReport>,
+    /// Seconds in the NN stage.
+    pub seconds_mean: f64,
+    /// Seconds in the GP stage.
+    pub seconds_gp: f64,
+    /// Total seconds.
+    pub seconds: f64,
+}
+
+/// How a rollout turns a prediction into a transition.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RolloutRule {
+    /// One of the rules of [`crate::sampling::Rule`].
+    Draw(Rule),
+    /// The reference code's H-UCRL random-search approximation (bugs fixed).
+    HucrlSearch {
+        /// Perturbation scale β.
+        beta: f64,
+        /// Candidates besides the mean.
+        num_samples: usize,
+        /// Clip of each perturbation (raw state-change units).
+        clip: f64,
+    },
+}
+
+/// Result of a rollout step.
+#[derive(Clone, Debug)]
+pub struct Rollout {
+    /// `n × d` next states.
+    pub next_states: Mat<f64>,
+    /// `n` rewards.
+    pub rewards: Vec<f64>,
+    /// The predictive distribution used (raw units), if asked for.
+    pub prediction: Option<Prediction>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub(crate) struct Normalizers {
+    pub input: Normalizer,
+    pub target: Normalizer,
+    /// Residual shift/scale in NN (normalized-target) units (GP kind).
+    pub residual: Normalizer,
+}
+
+/// A HOT-GP model: fit it on transitions, then predict and roll out.
+#[derive(Clone)]
+pub struct HotGpModel {
+    pub(crate) dims: Dims,
+    pub(crate) config: ModelConfig,
+    pub(crate) version: u64,
+    pub(crate) norm: Option<Normalizers>,
+    pub(crate) nn: GaussianMlp,
+    pub(crate) ensemble: Option<GaussianEnsemble>,
+    pub(crate) gp: ResidualGp,
+    pub(crate) predictor: Option<std::sync::Arc<GpPredictor>>,
+    pub(crate) last_report: Option<FitReport>,
+}
+
+impl HotGpModel {
+    /// A new, unfitted model.
+    pub fn new(dims: Dims, config: ModelConfig) -> Result<Self, ModelError> {
+        if dims.state == 0 {
+            return Err(ModelError::InvalidParameter { name: "state_dim", reason: "must be positive".into() });
+        }
+        let nn = GaussianMlp::new(dims.input(), dims.output(), &config.mlp, config.seed)?;
+        let ensemble = match config.kind {
+            ModelKind::Ensemble => {
+                Some(GaussianEnsemble::new(dims.input(), dims.output(), &config.ensemble, config.seed)?)
+            }
+            ModelKind::Gp => None,
+        };
+        let gp = ResidualGp::new(config.gp.clone());
+        Ok(Self { dims, config, version: 0, norm: None, nn, ensemble, gp, predictor: None, last_report: None })
+    }
+
+    /// Dimensions.
+    pub fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    /// Configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// Number of completed fits (0 = unfitted).
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// The last fit's report.
+    pub fn last_report(&self) -> Option<&FitReport> {
+        self.last_report.as_ref()
+    }
+
+    /// Refit on all of `data` (warm start from the current weights).
+    pub fn fit(&mut self, data: &Transitions) -> Result<FitReport, ModelError> {
+        let started = Instant::now();
+        data.validate()?;
+        self.check_dims(data.states.ncols(), data.actions.ncols())?;
+        let n = data.len();
+        const MIN_FIT: usize = 10;
+        if n < MIN_FIT {
+            return Err(ModelError::NotEnoughData { needed: MIN_FIT, have: n });
+        }
+        // A fresh stream per fit, reproducible from (seed, version).
+        let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed ^ (self.version.wrapping_mul(0x9E37_79B9_7F4A_7C15)));
+        let raw_x = data.inputs();
+        let raw_y = data.targets();
+        let input = Normalizer::fit(raw_x.as_ref());
+        let target = Normalizer::fit(raw_y.as_ref());
+        let x = input.apply(raw_x.as_ref());
+        let y = target.apply(raw_y.as_ref());
+        let (train, val) = split_train_val(n, self.config.mlp.val_fraction, &mut rng);
+        let t_mean = Instant::now();
+        if let Some(ens) = self.ensemble.as_mut() {
+            let rep = ens.fit(x.as_ref(), y.as_ref(), &train, &val, &mut rng)?;
+            let seconds_mean = t_mean.elapsed().as_secs_f64();
+            self.norm = Some(Normalizers { input, target, residual: Normalizer::identity(self.dims.output()) });
+            self.version += 1;
+            let report = FitReport {
+                version: self.version,
+                num_transitions: n,
+                num_train: train.len(),
+                num_val: val.len(),
+                mean: MeanReport::Ensemble(rep),
+                gp: None,
+                seconds_mean,
+                seconds_gp: 0.0,
+                seconds: started.elapsed().as_secs_f64(),
+            };
+            self.last_report = Some(report.clone());
+            return Ok(report);
+        }
+        let nn_report = self.nn.fit(x.as_ref(), y.as_ref(), &train, &val, &mut rng)?;
+        let seconds_mean = t_mean.elapsed().as_secs_f64();
+        let t_gp = Instant::now();
+        let pool = match self.config.residuals {
+            ResidualSource::HeldOut if val.len() >= 2 => val.clone(),
+            _ => train.clone(),
+        };
+        let mut pick = pool;
+        pick.shuffle(&mut rng);
+        pick.truncate(self.config.gp_subsample.max(2));
+        let xs = Mat::<f64>::from_fn(pick.len(), x.ncols(), |i, j| x[(pick[i], j)]);
+        let nn_mean = self.nn.predict_mean(xs.as_ref())?;
+        let e = Mat::<f64>::from_fn(pick.len(), y.ncols(), |i, j| y[(pick[i], j)] - nn_mean[(i, j)]);
+        let residual = Normalizer::fit(e.as_ref());
+        let en = residual.apply(e.as_ref());
+        let gp_report = self.gp.fit(xs.as_ref(), en.as_ref(), &mut rng)?;
+        self.predictor = Some(std::sync::Arc::new(self.gp.predictor()?));
+        let seconds_gp = t_gp.elapsed().as_secs_f64();
+        self.norm = Some(Normalizers { input, target, residual });
+        self.version += 1;
+        let report = FitReport {
+            version: self.version,
+            num_transitions: n,
+            num_train: train.len(),
+            num_val: val.len(),
+            mean: MeanReport::Mlp(nn_report),
+            gp: Some(gp_report),
+            seconds_mean,
+            seconds_gp,
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        self.last_report = Some(report.clone());
+        Ok(report)
+    }
+
+    fn check_dims(&self, state: usize, action: usize) -> Result<(), ModelError> {
+        if state != self.dims.state {
+            return Err(ModelError::Dimension { what: "state columns", expected: self.dims.state, got: state });
+        }
+        if action != self.dims.action {
+            return Err(ModelError::Dimension { what: "action columns", expected: self.dims.action, got: action });
+        }
+        Ok(())
+    }
+
+    fn normalized_inputs(&self, states: MatRef<'_, f64>, actions: MatRef<'_, f64>) -> Result<(Mat<f64>, &Normalizers), ModelError> {
+        let norm = self.norm.as_ref().ok_or(ModelError::NotFitted)?;
+        self.check_dims(states.ncols(), actions.ncols())?;
+        if states.nrows() != actions.nrows() {
+            return Err(ModelError::Dimension { what: "actions rows", expected: states.nrows(), got: actions.nrows() });
+        }
+        check_finite(states, "states")?;
+        check_finite(actions, "actions")?;
+        Ok((norm.input.apply(inputs(states, actions).as_ref()), norm))
+    }
+
+    /// Predictive mean and full covariance of `y = [s' − s, r]` in raw units (GP kind;
+    /// for the ensemble, the prediction of a random elite per row drawn from `seed`).
+    pub fn predict(&self, states: MatRef<'_, f64>, actions: MatRef<'_, f64>, seed: u64) -> Result<Prediction, ModelError> {
+        let (x, norm) = self.normalized_inputs(states, actions)?;
+        let t = self.dims.output();
+        if let Some(ens) = &self.ensemble {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut p = ens.predict_random_elite(x.as_ref(), &mut rng)?;
+            to_raw(&mut p, &norm.target, None, &Normalizer::identity(t));
+            return Ok(p);
+        }
+        let predictor = self.predictor.as_ref().ok_or(ModelError::NotFitted)?;
+        let mut p = predictor.predict(x.as_ref());
+        let nn = self.nn.predict_mean(x.as_ref())?;
+        to_raw(&mut p, &norm.target, Some(&nn), &norm.residual);
+        if p.mean.iter().chain(&p.cov).any(|v| !v.is_finite()) {
+            return Err(ModelError::NonFinite { what: "prediction" });
+        }
+        Ok(p)
+    }
+
+    /// The NN mean's own prediction in raw units: mean and variance head (diagonal).
+    pub fn predict_nn(&self, states: MatRef<'_, f64>, actions: MatRef<'_, f64>) -> Result<(Mat<f64>, Mat<f64>), ModelError> {
+        let (x, norm) = self.normalized_inputs(states, actions)?;
+        let (m, lv) = self.nn.predict(x.as_ref())?;
+        let t = self.dims.output();
+        let mean = Mat::from_fn(x.nrows(), t, |i, j| norm.target.mean[j] + norm.target.std[j] * m[(i, j)]);
+        let var = Mat::from_fn(x.nrows(), t, |i, j| norm.target.std[j].powi(2) * lv[(i, j)].exp());
+        Ok((mean, var))
+    }
+
+    /// One imagined step from each row of `states` under `actions`.
+    pub fn rollout(
+        &self,
+        states: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+        rule: &RolloutRule,
+        eta: Option<&[f64]>,
+        seed: u64,
+        return_prediction: bool,
+    ) -> Result<Rollout, ModelError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let pred = self.predict(states, actions, seed.wrapping_add(1))?;
+        let y = match rule {
+            RolloutRule::Draw(r) => draw(r, &pred, eta, &mut rng)?,
+            RolloutRule::HucrlSearch { beta, num_samples, clip } => {
+                let d = self.dims.state;
+                let reward_at = |deltas: &[f64]| -> Result<Vec<f64>, ModelError> {
+                    let s2 = Mat::<f64>::from_fn(states.nrows(), d, |i, j| states[(i, j)] + deltas[i * d + j]);
+                    let p = self.predict(s2.as_ref(), actions, seed.wrapping_add(2))?;
+                    Ok((0..p.n).map(|i| p.mean[i * p.t + d]).collect())
+                };
+                hucrl_random_search(&pred, *beta, *num_samples, *clip, reward_at, &mut rng)?
+            }
+        };
+        let (n, t, d) = (states.nrows(), self.dims.output(), self.dims.state);
+        let next_states = Mat::from_fn(n, d, |i, j| states[(i, j)] + y[i * t + j]);
+        let rewards = (0..n).map(|i| y[i * t + d]).collect();
+        Ok(Rollout { next_states, rewards, prediction: return_prediction.then_some(pred) })
+    }
+}
+
+/// Map a prediction in normalized residual units to raw target units (see module docs).
+fn to_raw(p: &mut Prediction, target: &Normalizer, nn: Option<&Mat<f64>>, residual: &Normalizer) {
+    let t = p.t;
+    let scale: Vec<f64> = (0..t).map(|j| target.std[j] * residual.std[j]).collect();
+    for i in 0..p.n {
+        for j in 0..t {
+            let base = nn.map_or(0.0, |m| m[(i, j)]) + residual.mean[j];
+            let v = &mut p.mean[i * t + j];
+            *v = target.mean[j] + target.std[j] * base + scale[j] * *v;
+        }
+        let c = &mut p.cov[i * t * t..(i + 1) * t * t];
+        for a in 0..t {
+            for b in 0..t {
+                c[a * t + b] *= scale[a] * scale[b];
+            }
+        }
+    }
+}

@@ -1,1 +1,104 @@
-//! snapshot
+//! Model snapshots: everything needed to resume serving and warm-started fitting.
+//!
+//! # Format (version 1)
+//!
+//! ```text
+//! bytes 0..8    magic  b"HOTGPSNP"
+//! bytes 8..12   format version, u32 little-endian (currently 1)
+//! bytes 12..    postcard encoding (https://postcard.jamesmunns.com, wire format 1.0)
+//!               of `SnapshotV1`: dims, config, model version, normalizers, NN weights
+//!               and Adam moments, ensemble members, GP flat parameters (layout in
+//!               `lmc::Layout`) and GP Adam state, last fit report
+//! ```
+//!
+//! f64 values are stored as their 8 little-endian bytes, so a round trip reproduces
+//! predictions bit for bit. A reader rejects a wrong magic, an unknown version and
+//! trailing bytes with [`ModelError::Snapshot`].
+
+use serde::{Deserialize, Serialize};
+
+use crate::lmc::{GpParams, ResidualGp};
+use crate::mean::{EnsembleParams, GaussianEnsemble, GaussianMlp, MlpParams};
+use crate::model::{Dims, FitReport, HotGpModel, ModelConfig, Normalizers};
+use crate::optim::Adam;
+use crate::ModelError;
+
+const MAGIC: &[u8; 8] = b"HOTGPSNP";
+const FORMAT_VERSION: u32 = 1;
+
+#[derive(Serialize, Deserialize)]
+struct SnapshotV1 {
+    dims: Dims,
+    config: ModelConfig,
+    version: u64,
+    norm: Option<Normalizers>,
+    nn: MlpParams,
+    ensemble: Option<EnsembleParams>,
+    gp_params: Option<GpParams>,
+    gp_adam: Option<Adam>,
+    last_report: Option<FitReport>,
+}
+
+impl HotGpModel {
+    /// Encode the model (see the module docs for the format).
+    pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
+        let snap = SnapshotV1 {
+            dims: self.dims,
+            config: self.config.clone(),
+            version: self.version,
+            norm: self.norm.clone(),
+            nn: self.nn.to_params(),
+            ensemble: self.ensemble.as_ref().map(|e| e.to_params()),
+            gp_params: self.gp.params.clone(),
+            gp_adam: self.gp.adam.clone(),
+            last_report: self.last_report.clone(),
+        };
+        let mut out = Vec::with_capacity(1 << 20);
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        let body = postcard::to_stdvec(&snap).map_err(|e| ModelError::Snapshot(e.to_string()))?;
+        out.extend_from_slice(&body);
+        Ok(out)
+    }
+
+    /// Decode a model written by [`HotGpModel::to_bytes`].
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
+        if bytes.len() < 12 || &bytes[..8] != MAGIC {
+            return Err(ModelError::Snapshot("not a HOT-GP snapshot (bad magic)".into()));
+        }
+        let mut v = [0u8; 4];
+        v.copy_from_slice(&bytes[8..12]);
+        let format = u32::from_le_bytes(v);
+        if format != FORMAT_VERSION {
+            return Err(ModelError::Snapshot(format!("unsupported snapshot format {format}")));
+        }
+        let (snap, rest): (SnapshotV1, &[u8]) =
+            postcard::take_from_bytes(&bytes[12..]).map_err(|e| ModelError::Snapshot(e.to_string()))?;
+        if !rest.is_empty() {
+            return Err(ModelError::Snapshot(format!("{} trailing bytes", rest.len())));
+        }
+        let nn = GaussianMlp::from_params(snap.nn, &snap.config.mlp)?;
+        let ensemble = match snap.ensemble {
+            Some(p) => Some(GaussianEnsemble::from_params(p, &snap.config.ensemble)?),
+            None => None,
+        };
+        let mut gp = ResidualGp::new(snap.config.gp.clone());
+        gp.params = snap.gp_params;
+        gp.adam = snap.gp_adam;
+        let predictor = match &gp.params {
+            Some(_) if snap.norm.is_some() => Some(std::sync::Arc::new(gp.predictor()?)),
+            _ => None,
+        };
+        Ok(Self {
+            dims: snap.dims,
+            config: snap.config,
+            version: snap.version,
+            norm: snap.norm,
+            nn,
+            ensemble,
+            gp,
+            predictor,
+            last_report: snap.last_report,
+        })
+    }
+}

@@ -93,6 +93,7 @@ impl Latent {
         x: MatRef<'_, f64>,
         jitter: f64,
         max_jitter: f64,
+        var_jitter: f64,
     ) -> Result<LatentForward, ModelError> {
         let mm = self.num_inducing();
         let b = x.nrows();
@@ -111,7 +112,7 @@ impl Latent {
             mean[j] = wc.iter().zip(&self.m).map(|(a, c)| a * c).sum();
             let ww: f64 = wc.iter().map(|v| v * v).sum();
             let pp: f64 = pc.iter().map(|v| v * v).sum();
-            var[j] = self.kernel.scale - ww + pp;
+            var[j] = self.kernel.scale + var_jitter - ww + pp;
         }
         let kl = kl_whitened(&self.m, self.c.as_ref());
         Ok(LatentForward { mean, var, kl, jitter: chol.jitter, kzz, kzx, l: chol.l, w, p })

@@ -8,6 +8,10 @@ use clap::{Parser, Subcommand};
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+mod bench;
+mod fit_predict;
+mod io;
+mod oracle;
 mod truncnorm;
 
 #[derive(Parser)]
@@ -21,11 +25,20 @@ struct Cli {
 enum Command {
     /// Draw from the truncated normal and report its quantiles (JSON in, JSON out).
     Truncnorm(truncnorm::Args),
+    /// Evaluate the residual GP from explicit parameters (JSON), for oracle tests.
+    Oracle(oracle::Args),
+    /// Timings at HalfCheetah sizes (JSON on stdout).
+    Bench(bench::Args),
+    /// Fit the full model on transitions and predict at test inputs (JSON in, JSON out).
+    FitPredict(fit_predict::Args),
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Truncnorm(args) => truncnorm::run(args),
+        Command::FitPredict(args) => fit_predict::run(args),
+        Command::Bench(args) => bench::run(args),
+        Command::Oracle(args) => oracle::run(args),
     }
 }

@@ -42,6 +42,9 @@ pub struct Jitter {
     pub kzz: f64,
     /// Largest jitter to try on `K_ZZ`.
     pub max: f64,
+    /// Jitter added to every latent's marginal variance (GPyTorch's
+    /// `VariationalStrategy` adds one to its data–data covariance).
+    pub latent: f64,
     /// Jitter on each point's `Σ_f`.
     pub output: f64,
 }
@@ -66,7 +69,7 @@ pub fn elbo(
     let latents: Vec<_> = (0..qn).map(|q| params.latent(q)).collect();
     let fwd: Vec<LatentForward> = latents
         .par_iter()
-        .map(|lat| lat.forward(x, jitter.kzz, jitter.max))
+        .map(|lat| lat.forward(x, jitter.kzz, jitter.max, jitter.latent))
         .collect::<Result<_, _>>()?;
     let mu = Mat::<f64>::from_fn(bsz, qn, |b, q| fwd[q].mean[b]);
     let a = params.mix();

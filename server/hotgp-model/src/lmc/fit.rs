@@ -63,7 +63,12 @@ impl ResidualGp {
 
     /// Jitter settings from the config.
     pub fn jitter(&self) -> Jitter {
-        Jitter { kzz: self.config.kzz_jitter, max: self.config.max_jitter, output: self.config.output_jitter }
+        Jitter {
+            kzz: self.config.kzz_jitter,
+            max: self.config.max_jitter,
+            latent: self.config.latent_jitter,
+            output: self.config.output_jitter,
+        }
     }
 
     /// The layout a fit on `n` points of dimension `d` with `t` outputs uses.
@@ -100,12 +105,12 @@ impl ResidualGp {
             self.params = Some(initialize(&self.config, layout, x, y, rng));
             self.adam = Some(Adam::new(layout.len(), self.config.lr));
         }
+        let jitter = self.jitter();
         let (Some(params), Some(adam)) = (self.params.as_mut(), self.adam.as_mut()) else {
             return Err(ModelError::NotFitted);
         };
         adam.lr = self.config.lr;
         let cfg = &self.config;
-        let jitter = Jitter { kzz: cfg.kzz_jitter, max: cfg.max_jitter, output: cfg.output_jitter };
         let num_data = n as f64;
         let mask = trainable_mask(cfg, &layout);
         let mut order: Vec<usize> = (0..n).collect();

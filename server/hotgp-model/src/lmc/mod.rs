@@ -83,6 +83,8 @@ pub struct GpConfig {
     pub kzz_jitter: f64,
     /// Largest jitter tried before reporting a non-PD matrix.
     pub max_jitter: f64,
+    /// Jitter added to each latent's marginal variance.
+    pub latent_jitter: f64,
     /// Jitter added to each point's `Σ_f` (GPyTorch's LMC adds one too).
     pub output_jitter: f64,
     /// Floor of every noise variance (normalized units).
@@ -109,6 +111,7 @@ impl Default for GpConfig {
             window: 10,
             kzz_jitter: 1e-6,
             max_jitter: 1e-2,
+            latent_jitter: 0.0,
             output_jitter: 0.0,
             noise_floor: 1e-4,
             init_signal_fraction: 0.5,

@@ -35,6 +35,7 @@ pub struct GpPredictor {
     aa: Mat<f64>,
     /// vec(Σn + ε_o I), length T².
     noise: Vec<f64>,
+    latent_jitter: f64,
     t: usize,
     d: usize,
 }
@@ -74,7 +75,7 @@ impl GpPredictor {
         let noise = (0..t * t)
             .map(|ij| sn[(ij / t, ij % t)] + if ij / t == ij % t { jitter.output } else { 0.0 })
             .collect();
-        Ok(Self { latents, at, aa, noise, t, d: l.d })
+        Ok(Self { latents, at, aa, noise, latent_jitter: jitter.latent, t, d: l.d })
     }
 
     /// Number of outputs.
@@ -105,6 +106,7 @@ impl GpPredictor {
         let b = x.nrows();
         let t = self.t;
         let q = self.latents.len();
+        let latent_jitter = self.latent_jitter;
         let per: Vec<(Vec<f64>, Vec<f64>)> = self
             .latents
             .par_iter()
@@ -120,7 +122,7 @@ impl GpPredictor {
                     mean[j] = kc.iter().zip(&lp.w).map(|(a, c)| a * c).sum();
                     let quad: f64 = kc.iter().zip(qc).map(|(a, c)| a * c).sum();
                     // Variance floor: round-off can push a tiny variance below zero.
-                    var[j] = (lp.kernel.scale + quad).max(0.0);
+                    var[j] = (lp.kernel.scale + quad).max(0.0) + latent_jitter;
                 }
                 (mean, var)
             })

@@ -52,7 +52,7 @@ fn elbo_gradient_matches_central_differences_for_every_parameter() {
     let l = Layout { d: 3, t: 3, q: 2, m: 4, r: 2 };
     let p = random_params(l, &mut rng);
     let (x, y) = data(7, l.d, l.t, &mut rng);
-    let jit = Jitter { kzz: 1e-6, max: 1e-6, output: 1e-3 };
+    let jit = Jitter { kzz: 1e-6, max: 1e-6, latent: 0.0, output: 1e-3 };
     let mut g = vec![0.0; l.len()];
     elbo(&p, x.as_ref(), y.as_ref(), 20.0, jit, Some(&mut g)).unwrap();
     let (_, _, _, _, co) = l.latent_fields();
@@ -117,7 +117,7 @@ fn sparse_gp_with_inducing_at_data_equals_exact_gp_and_bounds_it_otherwise() {
     let (a, tau, g) = (0.9, 0.08, 0.02);
     let xs = Mat::<f64>::from_fn(5, 2, |_, _| rng.random::<f64>());
     let (lml, exact_mean) = exact_lml_and_mean(&x, &yv, &kern, a, tau + g, &xs);
-    let jit = Jitter { kzz: 1e-10, max: 1e-10, output: 0.0 };
+    let jit = Jitter { kzz: 1e-10, max: 1e-10, latent: 0.0, output: 0.0 };
     for m in [n, 8] {
         let l = Layout { d: 2, t: 1, q: 1, m, r: 0 };
         let mut p = GpParams::zeros(l, 1e-6);
@@ -147,7 +147,7 @@ fn closed_form_update_is_a_stationary_point_for_one_latent() {
     let l = Layout { d: 2, t: 3, q: 1, m: 5, r: 1 };
     let mut p = random_params(l, &mut rng);
     let (x, y) = data(30, l.d, l.t, &mut rng);
-    let jit = Jitter { kzz: 1e-6, max: 1e-6, output: 0.0 };
+    let jit = Jitter { kzz: 1e-6, max: 1e-6, latent: 0.0, output: 0.0 };
     let before = elbo(&p, x.as_ref(), y.as_ref(), 30.0, jit, None).unwrap().elbo;
     closed_form_sweep_for_tests(&mut p, x.as_ref(), y.as_ref(), 30.0, jit);
     let mut g = vec![0.0; l.len()];
@@ -166,13 +166,13 @@ fn predictor_matches_the_training_forward_pass() {
     let l = Layout { d: 3, t: 4, q: 3, m: 6, r: 2 };
     let p = random_params(l, &mut rng);
     let (x, _) = data(9, l.d, l.t, &mut rng);
-    let jit = Jitter { kzz: 1e-6, max: 1e-6, output: 1e-4 };
+    let jit = Jitter { kzz: 1e-6, max: 1e-6, latent: 0.0, output: 1e-4 };
     let pred = GpPredictor::new(&p, jit).unwrap().predict(x.as_ref());
     let a = p.mix();
     let sn = p.noise().covariance();
     for i in 0..x.nrows() {
         let xi = x.subrows(i, 1);
-        let fw: Vec<_> = (0..l.q).map(|q| p.latent(q).forward(xi, jit.kzz, jit.max).unwrap()).collect();
+        let fw: Vec<_> = (0..l.q).map(|q| p.latent(q).forward(xi, jit.kzz, jit.max, 0.0).unwrap()).collect();
         for r in 0..l.t {
             let m: f64 = (0..l.q).map(|q| a[(q, r)] * fw[q].mean[0]).sum();
             assert!((pred.mean_of(i)[r] - m).abs() < 1e-10);

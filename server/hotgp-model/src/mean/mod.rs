@@ -1,1 +1,85 @@
-//! Neural-network mean (placeholder until written).
+//! Neural-network mean of the model: a Gaussian MLP (mean and log-variance heads)
+//! trained with the heteroscedastic Gaussian NLL, and the MBPO ensemble baseline.
+//!
+//! * [`GaussianMlp`]: `D → layers × hidden (SiLU) → (μ, log σ²)`, Adam with coupled L2,
+//!   early stopping on the validation MSE of the mean head, warm start across fits.
+//! * [`GaussianEnsemble`]: bootstrap ensemble of [`GaussianMlp`]s with elites and the
+//!   "random elite per row" propagation of MBPO.
+//!
+//! Threads: candle's own matmul reads its thread count from `RAYON_NUM_THREADS` (or the
+//! physical core count) on every call, a process-wide setting. We bypass it: every
+//! matrix product goes through a custom candle op ([`matmul`]) that calls faer's GEMM
+//! with a per-call [`faer::Par`], so training steps run on one thread and large
+//! prediction batches on the global rayon pool, without touching any global state.
+//! Candle's element-wise kernels only go parallel above 64k elements (its own pool),
+//! which a training batch of 256 × 200 stays below.
+
+mod adam;
+pub mod ensemble;
+mod matmul;
+pub mod mlp;
+mod ops;
+mod train;
+
+pub use ensemble::{EnsembleConfig, EnsembleParams, EnsembleReport, GaussianEnsemble};
+pub use mlp::{GaussianMlp, MlpParams, MlpReport};
+
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Hyper-parameters of a [`GaussianMlp`] and of its training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MlpConfig {
+    /// Width of every hidden layer.
+    pub hidden: usize,
+    /// Number of hidden layers (each followed by SiLU).
+    pub layers: usize,
+    /// Lower soft bound of the predicted log-variance.
+    pub min_logvar: f64,
+    /// Upper soft bound of the predicted log-variance.
+    pub max_logvar: f64,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Coupled L2 weight decay (added to the gradient, as PyTorch's `Adam`).
+    pub weight_decay: f64,
+    /// Minibatch size (the last partial batch of an epoch is kept).
+    pub batch_size: usize,
+    /// Fraction of the data held out for validation by [`split_train_val`].
+    pub val_fraction: f64,
+    /// Stop after this many consecutive epochs without improvement.
+    pub patience: usize,
+    /// An epoch improves if `(best − new) / |best|` exceeds this.
+    pub min_rel_improvement: f64,
+    /// Safety cap on the number of epochs of one fit.
+    pub max_epochs: usize,
+}
+
+impl Default for MlpConfig {
+    fn default() -> Self {
+        Self {
+            hidden: 200,
+            layers: 4,
+            min_logvar: -10.0,
+            max_logvar: 0.5,
+            lr: 1e-3,
+            weight_decay: 5e-5,
+            batch_size: 256,
+            val_fraction: 0.2,
+            patience: 5,
+            min_rel_improvement: 0.01,
+            max_epochs: 500,
+        }
+    }
+}
+
+/// Shuffles `0..n` and splits it into (train, validation), the validation part being the
+/// last `round(n · val_fraction)` indices of the permutation (as the reference does).
+pub fn split_train_val(n: usize, val_fraction: f64, rng: &mut ChaCha8Rng) -> (Vec<usize>, Vec<usize>) {
+    let mut idx: Vec<usize> = (0..n).collect();
+    idx.shuffle(rng);
+    let n_val = ((n as f64) * val_fraction.clamp(0.0, 1.0)).round() as usize;
+    let val = idx.split_off(n - n_val.min(n));
+    (idx, val)
+}

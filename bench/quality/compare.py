@@ -1,0 +1,390 @@
+"""Held-out quality of the Rust HOT-GP model against a skilled GPyTorch user's model.
+
+For each task: random-policy transitions (``collect.py``; the first 5000 train, the last
+1000 are held out, so held-out points come from later episodes), three models fit on the
+same training set and scored on the same held-out set:
+
+* ``rust``: ``target/release/hotgp-tool fit-predict`` (JSON in/out, default config);
+* ``gpytorch``: ``gpytorch_skilled.py`` (NN mean + residual LMC SVGP);
+* ``nn-head``: the NN mean's own diagonal Gaussian (mean and variance heads of the
+  GPyTorch model's NN).
+
+Metrics (targets y = [s' - s, r], raw units):
+* ``nll``: mean over points of -log N(y | mu, Sigma) with the full T x T Sigma;
+* ``cov50``/``cov90``: share of (point, output) pairs with |y - mu| <= z sqrt(Sigma_tt);
+* optimistic state shift at q_lo = 0.5: model shift_j = mean_n Sigma_{s_j r} / Sigma_rr *
+  sigma_r * phi(0) / 0.5; empirical shift_j = mean of (y_sj - mu_sj) over held-out points
+  with y_r - mu_r > 0; both over the state-residual RMSE of dim j. Reported: the norm
+  ratio model/empirical, their cosine, and the median per-dim ratio over dims whose
+  empirical shift exceeds 2 standard errors;
+* fit wall time (seconds) and its ratio to GPyTorch's.
+
+Run from the repo root:
+  .venv/bin/python bench/quality/compare.py            # full (GPyTorch ~minutes per fit)
+  .venv/bin/python bench/quality/compare.py --quick    # smoke run (50 GP epochs)
+  .venv/bin/python bench/quality/compare.py --skip-rust --tasks Reacher-v5
+Writes ``bench/quality/out/results.md`` and ``results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import collect
+import gpytorch_skilled
+import numpy as np
+import torch
+from scipy.stats import norm
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent.parent
+OUT_DIR = HERE / "out"
+RUST_TOOL = REPO / "target" / "release" / "hotgp-tool"
+N_TRAIN = 5000
+N_TEST = 1000
+Q_LO = 0.5
+# E[r' - mu_r] / sigma_r for r' ~ N(mu_r, sigma_r^2) truncated to its upper half (q_lo = 0.5).
+UPPER_HALF_MEAN = float(norm.pdf(norm.ppf(Q_LO)) / (1.0 - Q_LO))
+COVERAGE_LEVELS = (0.5, 0.9)
+COVERAGE_TOLERANCE = 0.07
+SHIFT_RATIO_BAND = (0.5, 2.0)
+MAX_TIME_RATIO = 0.2
+# NN weight decay per task (reference configs: 1e-5 on HalfCheetah, 5e-5 elsewhere).
+NN_WEIGHT_DECAY = {"HalfCheetah-v5": 1e-5}
+DEFAULT_WEIGHT_DECAY = 5e-5
+QUICK_GP_EPOCHS = 50
+
+
+@dataclass
+class Prediction:
+    mean: np.ndarray  # N x T
+    cov: np.ndarray  # N x T x T
+    fit_seconds: float
+    extra: dict[str, Any]
+
+
+def targets(data: dict[str, np.ndarray]) -> np.ndarray:
+    return np.concatenate([data["next_states"] - data["states"], data["rewards"][:, None]], axis=1)
+
+
+def split(data: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    train = {k: v[:N_TRAIN] for k, v in data.items()}
+    test = {k: v[N_TRAIN : N_TRAIN + N_TEST] for k, v in data.items()}
+    return train, test
+
+
+# --- metrics ---------------------------------------------------------------------------
+
+
+def gaussian_nll(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Per-point -log N(y | mean, cov), full covariance."""
+    chol = np.linalg.cholesky(cov)
+    sol = np.linalg.solve(chol, (y - mean)[..., None])[..., 0]
+    logdet = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(1)
+    return 0.5 * ((sol**2).sum(1) + logdet + y.shape[1] * math.log(2.0 * math.pi))
+
+
+def coverage(y: np.ndarray, mean: np.ndarray, cov: np.ndarray, level: float) -> float:
+    z = float(norm.ppf(0.5 + level / 2.0))
+    sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+    return float((np.abs(y - mean) <= z * sd).mean())
+
+
+def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
+    """Model vs empirical state shift that goes with an upper-half reward (see module doc)."""
+    resid = y - mean
+    e_s, e_r = resid[:, :-1], resid[:, -1]
+    rmse = np.sqrt((e_s**2).mean(0))
+    rmse = np.where(rmse > 0, rmse, 1.0)
+    s_rr = cov[:, -1, -1]
+    model = (cov[:, :-1, -1] / s_rr[:, None] * (np.sqrt(s_rr) * UPPER_HALF_MEAN)[:, None]).mean(
+        0
+    ) / rmse
+    upper = e_r > 0
+    sub = e_s[upper] / rmse
+    emp = sub.mean(0)
+    se = sub.std(0, ddof=1) / math.sqrt(len(sub))
+    significant = np.abs(emp) > 2.0 * se
+    emp_norm = float(np.linalg.norm(emp))
+    model_norm = float(np.linalg.norm(model))
+    cosine = (
+        float(model @ emp / (model_norm * emp_norm)) if model_norm > 0 and emp_norm > 0 else 0.0
+    )
+    ratios = model[significant] / emp[significant]
+    # Same, with the unconditional mean state residual (model bias) taken out.
+    centred = emp - (e_s / rmse).mean(0)
+    centred_norm = float(np.linalg.norm(centred))
+    return {
+        "norm_ratio": model_norm / emp_norm if emp_norm > 0 else float("nan"),
+        "cosine": cosine,
+        "median_ratio_significant": float(np.median(ratios)) if len(ratios) else float("nan"),
+        "n_significant": int(significant.sum()),
+        "model_shift": model.tolist(),
+        "empirical_shift": emp.tolist(),
+        "empirical_se": se.tolist(),
+        "empirical_shift_centred": centred.tolist(),
+        "norm_ratio_centred": model_norm / centred_norm if centred_norm > 0 else float("nan"),
+        "cosine_centred": (
+            float(model @ centred / (model_norm * centred_norm))
+            if model_norm > 0 and centred_norm > 0
+            else 0.0
+        ),
+    }
+
+
+def reward_state_correlations(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
+    """Held-out residual correlation of reward with each state dim vs the model's mean one."""
+    resid = y - mean
+    emp = np.array([np.corrcoef(resid[:, j], resid[:, -1])[0, 1] for j in range(y.shape[1] - 1)])
+    sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+    pred = (cov[:, :-1, -1] / (sd[:, :-1] * sd[:, -1:])).mean(0)
+    return {
+        "empirical": np.nan_to_num(emp).tolist(),
+        "predicted_mean": pred.tolist(),
+        "max_abs_empirical": float(np.nanmax(np.abs(emp))),
+        "max_abs_predicted": float(np.max(np.abs(pred))),
+    }
+
+
+def evaluate(y: np.ndarray, pred: Prediction) -> dict[str, Any]:
+    metrics: dict[str, Any] = {
+        "nll": float(gaussian_nll(y, pred.mean, pred.cov).mean()),
+        "rmse": float(np.sqrt(((y - pred.mean) ** 2).mean())),
+        "fit_seconds": pred.fit_seconds,
+    }
+    for level in COVERAGE_LEVELS:
+        metrics[f"cov{round(100 * level)}"] = coverage(y, pred.mean, pred.cov, level)
+    metrics["shift"] = optimistic_shift(y, pred.mean, pred.cov)
+    metrics["reward_state_corr"] = reward_state_correlations(y, pred.mean, pred.cov)
+    metrics["extra"] = pred.extra
+    return metrics
+
+
+# --- models ----------------------------------------------------------------------------
+
+
+def fit_gpytorch(
+    task: str,
+    train: dict[str, np.ndarray],
+    test: dict[str, np.ndarray],
+    seed: int,
+    gp_epochs: int,
+    gp_lr: float,
+) -> tuple[Prediction, Prediction]:
+    cfg = gpytorch_skilled.Config(
+        gp_epochs=gp_epochs,
+        gp_lr=gp_lr,
+        nn_weight_decay=NN_WEIGHT_DECAY.get(task, DEFAULT_WEIGHT_DECAY),
+    )
+    model = gpytorch_skilled.fit(train, cfg, seed)
+    mean, cov, nn_mean, nn_var = model.predict(test["states"], test["actions"])
+    check = model.check_against_gpytorch(test["states"][:4], test["actions"][:4])
+    times = model.times
+    extra = {
+        "nn_seconds": times.nn_seconds,
+        "gp_seconds": times.gp_seconds,
+        "nn_epochs": times.nn_epochs,
+        "gp_epochs": gp_epochs,
+        "gp_lr": gp_lr,
+        "gp_final_loss": times.gp_final_loss,
+        "gp_loss_trace": times.gp_loss_trace,
+        "max_abs_diff_vs_gpytorch_predictive": check,
+        **times.extra,
+    }
+    gp = Prediction(mean, cov, times.total_seconds, extra)
+    head = Prediction(nn_mean, np.stack([np.diag(v) for v in nn_var]), times.nn_seconds, {})
+    return gp, head
+
+
+def fit_rust(
+    train: dict[str, np.ndarray], test: dict[str, np.ndarray], seed: int, tool: Path
+) -> Prediction:
+    request = {
+        "train": {k: train[k].tolist() for k in ("states", "actions", "next_states", "rewards")},
+        "test": {k: test[k].tolist() for k in ("states", "actions")},
+        "seed": seed,
+        "config": {},
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = Path(tmp) / "in.json", Path(tmp) / "out.json"
+        src.write_text(json.dumps(request))
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [str(tool), "fit-predict", "--input", str(src), "--output", str(dst)],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(
+                f"hotgp-tool fit-predict failed ({proc.returncode}):\n{proc.stderr[-4000:]}"
+            )
+        out = json.loads(dst.read_text())
+    mean, cov = np.asarray(out["mean"], dtype=np.float64), np.asarray(out["cov"], dtype=np.float64)
+    k, t = len(test["states"]), train["states"].shape[1] + 1
+    if mean.shape != (k, t) or cov.shape != (k, t, t):
+        raise RuntimeError(
+            f"hotgp-tool returned mean {mean.shape}, cov {cov.shape}; "
+            f"expected ({k}, {t}) and ({k}, {t}, {t})"
+        )
+    if not (np.isfinite(mean).all() and np.isfinite(cov).all()):
+        raise RuntimeError("hotgp-tool returned non-finite values")
+    extra = {
+        "process_wall_seconds": wall,
+        "stderr_tail": proc.stderr[-2000:],
+        "report": out.get("report", {}),
+    }
+    return Prediction(mean, cov, float(out.get("fit_seconds", wall)), extra)
+
+
+# --- report ----------------------------------------------------------------------------
+
+
+def pass_fail(res: dict[str, dict[str, Any]]) -> dict[str, bool]:
+    """Targets for the Rust model (only meaningful when it ran)."""
+    rust, gp, head = res["rust"], res["gpytorch"], res["nn-head"]
+    checks = {
+        "nll_better_than_gpytorch": rust["nll"] < gp["nll"],
+        "nll_better_than_nn_head": rust["nll"] < head["nll"],
+    }
+    for level in COVERAGE_LEVELS:
+        key = f"cov{round(100 * level)}"
+        checks[f"{key}_within_7pts"] = abs(rust[key] - level) <= COVERAGE_TOLERANCE
+    lo, hi = SHIFT_RATIO_BAND
+    checks["shift_norm_ratio_in_band"] = lo <= rust["shift"]["norm_ratio"] <= hi
+    checks["fit_time_under_fifth"] = rust["fit_seconds"] < MAX_TIME_RATIO * gp["fit_seconds"]
+    return checks
+
+
+def markdown(results: dict[str, Any]) -> str:
+    lines = [
+        (
+            "| task | model | NLL/pt | cov50 | cov90 | shift ‖m‖/‖e‖ | cos "
+            "| median ratio (sig dims) | max\\|corr\\| pred / emp | fit s | fit ratio vs GPyTorch |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for task, res in results["tasks"].items():
+        gp_time = res["models"]["gpytorch"]["fit_seconds"]
+        for name, m in res["models"].items():
+            sh, rc = m["shift"], m["reward_state_corr"]
+            ratio = m["fit_seconds"] / gp_time if name != "nn-head" else float("nan")
+            cells = [
+                task,
+                name,
+                f"{m['nll']:.3f}",
+                f"{m['cov50']:.3f}",
+                f"{m['cov90']:.3f}",
+                f"{sh['norm_ratio']:.2f}",
+                f"{sh['cosine']:.2f}",
+                f"{sh['median_ratio_significant']:.2f} ({sh['n_significant']})",
+                f"{rc['max_abs_predicted']:.2f} / {rc['max_abs_empirical']:.2f}",
+                f"{m['fit_seconds']:.1f}",
+                "" if math.isnan(ratio) else f"{ratio:.3f}",
+            ]
+            lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(
+        "nn-head fit s = NN training time only; its shift is 0 by construction (diagonal). "
+        "GPyTorch fit s = NN + GP."
+    )
+    for task, res in results["tasks"].items():
+        if "pass_fail" in res:
+            items = ", ".join(
+                f"{k}: {'PASS' if v else 'FAIL'}" for k, v in res["pass_fail"].items()
+            )
+            lines.append(f"- {task} (rust): {items}")
+        if "rust_error" in res:
+            lines.append(f"- {task}: Rust model not run: {res['rust_error']}")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description="Held-out quality: Rust HOT-GP vs GPyTorch vs NN head."
+    )
+    parser.add_argument("--tasks", nargs="+", default=list(collect.DEFAULT_TASKS))
+    parser.add_argument("--seed", type=int, default=0, help="model seed (both models)")
+    parser.add_argument(
+        "--data-seed", type=int, default=collect.DEFAULT_SEED, help="environment/policy seed"
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help=f"{QUICK_GP_EPOCHS} GP epochs for GPyTorch (smoke run)"
+    )
+    parser.add_argument("--gp-lr", type=float, default=gpytorch_skilled.Config.gp_lr)
+    parser.add_argument(
+        "--skip-rust", action="store_true", help="score only GPyTorch and the NN head"
+    )
+    parser.add_argument(
+        "--build", action="store_true", help="cargo build --release -p hotgp-tool first"
+    )
+    parser.add_argument("--tool", type=Path, default=RUST_TOOL)
+    parser.add_argument("--out-dir", type=Path, default=OUT_DIR, help="where results.md/.json go")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    gp_epochs = QUICK_GP_EPOCHS if args.quick else gpytorch_skilled.Config.gp_epochs
+    if args.build and not args.skip_rust:
+        subprocess.run(["cargo", "build", "--release", "-p", "hotgp-tool"], cwd=REPO, check=True)
+
+    results: dict[str, Any] = {
+        "settings": {
+            "n_train": N_TRAIN,
+            "n_test": N_TEST,
+            "seed": args.seed,
+            "data_seed": args.data_seed,
+            "gp_epochs": gp_epochs,
+            "gp_lr": args.gp_lr,
+            "quick": args.quick,
+            "torch_threads": args.threads,
+            "q_lo": Q_LO,
+        },
+        "tasks": {},
+    }
+    for task in args.tasks:
+        data = collect.load_or_collect(task, N_TRAIN + N_TEST, args.data_seed)
+        train, test = split(data)
+        y = targets(test)
+        res: dict[str, Any] = {"models": {}}
+        if not args.skip_rust:
+            try:
+                print(f"[{task}] fitting Rust model ...", flush=True)
+                res["load_average_1min_before_rust"] = os.getloadavg()[0]
+                res["models"]["rust"] = evaluate(y, fit_rust(train, test, args.seed, args.tool))
+            except (OSError, RuntimeError, json.JSONDecodeError, KeyError) as err:
+                res["rust_error"] = str(err).splitlines()[0] if str(err) else type(err).__name__
+                print(f"[{task}] Rust model failed: {err}", flush=True)
+        print(f"[{task}] fitting GPyTorch model ({gp_epochs} GP epochs) ...", flush=True)
+        load_before = os.getloadavg()[0]
+        gp, head = fit_gpytorch(task, train, test, args.seed, gp_epochs, args.gp_lr)
+        res["load_average_1min"] = {"before_gpytorch": load_before, "after": os.getloadavg()[0]}
+        res["models"]["gpytorch"] = evaluate(y, gp)
+        res["models"]["nn-head"] = evaluate(y, head)
+        if "rust" in res["models"]:
+            res["pass_fail"] = pass_fail(res["models"])
+        results["tasks"][task] = res
+        print(
+            f"[{task}] done: "
+            + ", ".join(f"{k} nll {v['nll']:.3f}" for k, v in res["models"].items()),
+            flush=True,
+        )
+
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    table = markdown(results)
+    (args.out_dir / "results.md").write_text(table)
+    (args.out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,181 @@
+//! Fused candle ops of the MLP, each one pass over its data: a linear layer
+//! (`x · W + b` in one GEMM), SiLU and the log-variance soft clamp, with backward passes.
+
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Tensor};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, Par};
+
+use super::matmul::{clear_upper_registers, operand, MatMul};
+
+/// The contiguous f64 values of a tensor's storage.
+fn values<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f64]> {
+    let CpuStorage::F64(v) = s else {
+        bail!("{what}: only f64 is supported");
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => bail!("{what}: expected a contiguous tensor"),
+    }
+}
+
+/// `x · W + b` for `x: n × k`, `W: k × m`, `b: m`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Linear {
+    /// Threads of the GEMMs.
+    pub par: Par,
+}
+
+impl CustomOp3 for Linear {
+    fn name(&self) -> &'static str {
+        "hotgp-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F64(x), CpuStorage::F64(w)) = (s1, s2) else {
+            bail!("hotgp linear: only f64 is supported");
+        };
+        let (x, n, k) = operand(x, l1)?;
+        let (w, k2, m) = operand(w, l2)?;
+        let b = values(s3, l3, "hotgp linear bias")?;
+        if k != k2 || b.len() != m {
+            bail!("hotgp linear: shapes {n}×{k} · {k2}×{m} + {} do not match", b.len());
+        }
+        let mut out = Vec::with_capacity(n * m);
+        for _ in 0..n {
+            out.extend_from_slice(b);
+        }
+        if n * m > 0 && k > 0 {
+            let dst = MatMut::from_row_major_slice_mut(&mut out, n, m);
+            matmul(dst, Accum::Add, x.view(n, k), w.view(k, m), 1.0, self.par);
+            clear_upper_registers();
+        }
+        Ok((CpuStorage::F64(out), Shape::from((n, m))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let mm = MatMul { par: self.par };
+        let gx = if x.track_op() { Some(grad.apply_op2_no_bwd(&w.t()?, &mm)?) } else { None };
+        let gw = x.t()?.apply_op2_no_bwd(grad, &mm)?;
+        Ok((gx, Some(gw), Some(grad.sum(0)?)))
+    }
+}
+
+fn sigmoid(z: f64) -> f64 {
+    1.0 / (1.0 + (-z).exp())
+}
+
+/// `log(1 + eᶻ)`, stable for any `z`.
+fn softplus(z: f64) -> f64 {
+    z.max(0.0) + (-z.abs()).exp().ln_1p()
+}
+
+/// Applies `f` element-wise to a contiguous f64 tensor.
+fn map1(s: &CpuStorage, l: &Layout, what: &str, f: impl Fn(f64) -> f64) -> candle_core::Result<(CpuStorage, Shape)> {
+    let v = values(s, l, what)?;
+    Ok((CpuStorage::F64(v.iter().map(|&z| f(z)).collect()), l.shape().clone()))
+}
+
+/// `grad ⊙ f'(arg)` for contiguous f64 tensors of the same shape.
+struct Chain<F> {
+    name: &'static str,
+    df: F,
+}
+
+impl<F: Fn(f64) -> f64> CustomOp2 for Chain<F> {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let z = values(s1, l1, self.name)?;
+        let g = values(s2, l2, self.name)?;
+        if z.len() != g.len() {
+            bail!("{}: argument and gradient sizes differ", self.name);
+        }
+        let out = z.iter().zip(g).map(|(&z, &g)| g * (self.df)(z)).collect();
+        Ok((CpuStorage::F64(out), l1.shape().clone()))
+    }
+}
+
+fn chain(arg: &Tensor, grad: &Tensor, name: &'static str, df: impl Fn(f64) -> f64) -> candle_core::Result<Tensor> {
+    arg.apply_op2_no_bwd(&grad.contiguous()?, &Chain { name, df })
+}
+
+/// SiLU `z · σ(z)`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Silu;
+
+impl CustomOp1 for Silu {
+    fn name(&self) -> &'static str {
+        "hotgp-silu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        map1(s, l, "hotgp silu", |z| z / (1.0 + (-z).exp()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let d = |z: f64| {
+            let s = sigmoid(z);
+            s * (1.0 + z * (1.0 - s))
+        };
+        Ok(Some(chain(arg, grad, "hotgp silu grad", d)?))
+    }
+}
+
+/// The reference soft clamp of the log-variance: `u = max − softplus(max − z)`, then
+/// `min + softplus(u − min)`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct SoftClamp {
+    /// Lower soft bound.
+    pub min: f64,
+    /// Upper soft bound.
+    pub max: f64,
+}
+
+impl SoftClamp {
+    fn upper(&self, z: f64) -> f64 {
+        self.max - softplus(self.max - z)
+    }
+
+    fn apply(&self, z: f64) -> f64 {
+        self.min + softplus(self.upper(z) - self.min)
+    }
+}
+
+impl CustomOp1 for SoftClamp {
+    fn name(&self) -> &'static str {
+        "hotgp-soft-clamp"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        map1(s, l, "hotgp soft clamp", |z| self.apply(z))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let c = *self;
+        let d = move |z: f64| sigmoid(c.upper(z) - c.min) * sigmoid(c.max - z);
+        Ok(Some(chain(arg, grad, "hotgp soft clamp grad", d)?))
+    }
+}
