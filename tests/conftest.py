@@ -37,7 +37,7 @@ def hotgp_tool() -> Iterator[Path]:
         return
     cargo = shutil.which("cargo") or str(Path.home() / ".cargo" / "bin" / "cargo")
     if not Path(cargo).is_file():
-        pytest.skip("cargo not found; set HOTGP_TOOL to a built hotgp-tool")
+        pytest.fail("cargo not found; set HOTGP_TOOL to a built hotgp-tool")
     proc = subprocess.run(
         [cargo, "build", "--release", "-p", "hotgp-tool"],
         cwd=REPO_ROOT,
@@ -73,7 +73,7 @@ def run_hotgp_tool(hotgp_tool: Path) -> Callable[..., Any]:
         if subcommand not in known:
             known[subcommand] = has_subcommand(hotgp_tool, subcommand)
         if not known[subcommand]:
-            pytest.skip(f"hotgp-tool has no `{subcommand}` subcommand yet")
+            pytest.fail(f"hotgp-tool has no `{subcommand}` subcommand")
         inp = workdir / f"{subcommand}-in.json"
         out = workdir / f"{subcommand}-out.json"
         inp.write_text(json.dumps(payload))

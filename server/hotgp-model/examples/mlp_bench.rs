@@ -11,6 +11,15 @@ use rand_chacha::ChaCha8Rng;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// CPU time of the calling thread in seconds (first field of `/proc/thread-self/schedstat`),
+/// immune to other processes on a shared machine; 0 where unavailable.
+fn thread_cpu() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .map_or(0.0, |ns| ns * 1e-9)
+}
+
 fn main() -> Result<(), hotgp_model::ModelError> {
     let (d, t) = (23, 36);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -26,13 +35,14 @@ fn main() -> Result<(), hotgp_model::ModelError> {
     let train: Vec<usize> = (0..256 * steps).collect();
     let val: Vec<usize> = (n - 256..n).collect();
     net.fit(x.as_ref(), y.as_ref(), &train[..256], &val, &mut rng)?; // warm-up
-    let mut best = f64::INFINITY;
+    let (mut best, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
     for _ in 0..5 {
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), thread_cpu());
         net.fit(x.as_ref(), y.as_ref(), &train, &val, &mut rng)?;
         best = best.min(t0.elapsed().as_secs_f64() * 1e3 / steps as f64);
+        best_cpu = best_cpu.min((thread_cpu() - c0) * 1e3 / steps as f64);
     }
-    println!("train step (batch 256, {d}→4×200→{t}, f64, 1 thread): {best:.2} ms");
+    println!("train step (batch 256, {d}→4×200→{t}, f64, 1 thread): {best:.2} ms wall, {best_cpu:.2} ms thread CPU");
 
     if std::env::var("TRAIN_ONLY").is_ok() {
         return Ok(());

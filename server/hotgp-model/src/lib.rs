@@ -28,6 +28,7 @@ pub mod positive;
 pub mod prediction;
 pub mod sampling;
 pub mod snapshot;
+pub mod synthetic;
 pub mod variational;
 
 pub use error::ModelError;

@@ -1,42 +1,11 @@
 //! End-to-end model behaviour on a synthetic task whose reward is a known function of the
 //! next state, so the true reward–state coupling is known.
 
-use faer::Mat;
 use hotgp_model::lmc::Mixer;
 use hotgp_model::model::{Dims, HotGpModel, ModelConfig, RolloutRule};
 use hotgp_model::normalize::Transitions;
 use hotgp_model::sampling::{RewardScale, Rule};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
-
-const W: [f64; 3] = [1.0, -0.5, 0.0];
-const STATE_NOISE: f64 = 0.1;
-const REWARD_NOISE: f64 = 0.05;
-
-/// s' = s + 0.3·sin(s + a) + noise; r = W·s' + small noise.
-fn task(n: usize, seed: u64) -> Transitions {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let states = Mat::<f64>::from_fn(n, 3, |_, _| 2.0 * rng.random::<f64>() - 1.0);
-    let actions = Mat::<f64>::from_fn(n, 1, |_, _| 2.0 * rng.random::<f64>() - 1.0);
-    let mut next = Mat::<f64>::zeros(n, 3);
-    let mut rewards = vec![0.0; n];
-    for i in 0..n {
-        for j in 0..3 {
-            let e: f64 = rng.sample(StandardNormal);
-            next[(i, j)] = states[(i, j)] + 0.3 * (states[(i, j)] + actions[(i, 0)]).sin() + STATE_NOISE * e;
-        }
-        let e: f64 = rng.sample(StandardNormal);
-        rewards[i] = (0..3).map(|j| W[j] * next[(i, j)]).sum::<f64>() + REWARD_NOISE * e;
-    }
-    Transitions { states, actions, next_states: next, rewards }
-}
-
-fn true_corr(j: usize) -> f64 {
-    let wn: f64 = W.iter().map(|w| w * w).sum();
-    let sr = (wn * STATE_NOISE.powi(2) + REWARD_NOISE.powi(2)).sqrt();
-    W[j] * STATE_NOISE / sr
-}
+use hotgp_model::synthetic::LinearRewardTask;
 
 fn config(mixer: Mixer) -> ModelConfig {
     let mut c = ModelConfig::default();
@@ -48,15 +17,15 @@ fn config(mixer: Mixer) -> ModelConfig {
 
 struct Quality {
     coverage90: f64,
-    corr: [f64; 3],
+    corr: Vec<f64>,
 }
 
 fn evaluate(model: &HotGpModel, test: &Transitions) -> Quality {
     let p = model.predict(test.states.as_ref(), test.actions.as_ref(), 0).unwrap();
     let y = test.targets();
-    let (t, z90) = (p.t, 1.644_853_626_951_472_2);
+    let (t, d, z90) = (p.t, p.t - 1, 1.644_853_626_951_472_2);
     let mut inside = 0usize;
-    let mut corr = [0.0; 3];
+    let mut corr = vec![0.0; d];
     for i in 0..p.n {
         let (m, c) = (p.mean_of(i), p.cov_of(i));
         for j in 0..t {
@@ -65,7 +34,7 @@ fn evaluate(model: &HotGpModel, test: &Transitions) -> Quality {
             }
         }
         for (j, cj) in corr.iter_mut().enumerate() {
-            *cj += c[j * t + 3] / (c[j * t + j] * c[3 * t + 3]).sqrt() / p.n as f64;
+            *cj += c[j * t + d] / (c[j * t + j] * c[d * t + d]).sqrt() / p.n as f64;
         }
     }
     Quality { coverage90: inside as f64 / (p.n * t) as f64, corr }
@@ -73,21 +42,22 @@ fn evaluate(model: &HotGpModel, test: &Transitions) -> Quality {
 
 #[test]
 fn fitted_model_is_calibrated_and_couples_reward_to_state_as_the_task_does() {
-    let train = task(2500, 1);
-    let test = task(800, 2);
-    let mut model = HotGpModel::new(Dims { state: 3, action: 1 }, config(Mixer::Learned)).unwrap();
+    let task = LinearRewardTask::small();
+    let train = task.sample(2500, 1);
+    let test = task.sample(800, 2);
+    let dims = Dims { state: task.state_dim(), action: task.action_dim };
+    let mut model = HotGpModel::new(dims, config(Mixer::Learned)).unwrap();
     let report = model.fit(&train).unwrap();
     assert_eq!(report.version, 1);
     let q = evaluate(&model, &test);
     assert!((0.85..=0.95).contains(&q.coverage90), "90% coverage {}", q.coverage90);
-    for j in 0..3 {
-        assert!((q.corr[j] - true_corr(j)).abs() < 0.15, "corr[{j}] {} vs true {}", q.corr[j], true_corr(j));
+    for (j, c) in q.corr.iter().enumerate() {
+        assert!((c - task.true_corr(j)).abs() < 0.15, "corr[{j}] {c} vs true {}", task.true_corr(j));
     }
 
     // The optimistic rule moves the state along the coupling: with q_lo = 0.5 the reward
     // is above its mean, so Δs_0 goes up and Δs_1 down relative to the mean rule.
-    let s = test.states.as_ref();
-    let a = test.actions.as_ref();
+    let (s, a) = (test.states.as_ref(), test.actions.as_ref());
     let hot = RolloutRule::Draw(Rule::HotGp { q_lo: 0.5, q_hi: 1.0, sample_state: false, reward_scale: RewardScale::StdDev });
     let r_hot = model.rollout(s, a, &hot, None, 3, false).unwrap();
     let r_mean = model.rollout(s, a, &RolloutRule::Draw(Rule::Mean), None, 3, false).unwrap();
@@ -98,7 +68,7 @@ fn fitted_model_is_calibrated_and_couples_reward_to_state_as_the_task_does() {
     assert!(rew_gain > 0.0);
 
     // The ablation (identity mixer, diagonal noise) has no reward–state coupling at all.
-    let mut ablation = HotGpModel::new(Dims { state: 3, action: 1 }, config(Mixer::Identity)).unwrap();
+    let mut ablation = HotGpModel::new(dims, config(Mixer::Identity)).unwrap();
     ablation.fit(&train).unwrap();
     let qa = evaluate(&ablation, &test);
     assert!(qa.corr.iter().all(|c| c.abs() < 1e-12), "ablation corr {:?}", qa.corr);
@@ -107,9 +77,7 @@ fn fitted_model_is_calibrated_and_couples_reward_to_state_as_the_task_does() {
     // Snapshot round trip serves identical predictions, and a warm refit advances the version.
     let bytes = model.to_bytes().unwrap();
     let restored = HotGpModel::from_bytes(&bytes).unwrap();
-    let p1 = model.predict(s, a, 0).unwrap();
-    let p2 = restored.predict(s, a, 0).unwrap();
-    assert_eq!(p1, p2);
+    assert_eq!(model.predict(s, a, 0).unwrap(), restored.predict(s, a, 0).unwrap());
     assert_eq!(restored.version(), 1);
     let mut warm = restored;
     let rep2 = warm.fit(&train).unwrap();

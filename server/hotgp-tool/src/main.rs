@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 mod bench;
+mod demo;
 mod fit_predict;
 mod io;
 mod oracle;
@@ -23,6 +24,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Fit on a synthetic task and show what each rollout rule does.
+    Demo(demo::Args),
     /// Draw from the truncated normal and report its quantiles (JSON in, JSON out).
     Truncnorm(truncnorm::Args),
     /// Evaluate the residual GP from explicit parameters (JSON), for oracle tests.
@@ -36,6 +39,7 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Demo(args) => demo::run(args),
         Command::Truncnorm(args) => truncnorm::run(args),
         Command::FitPredict(args) => fit_predict::run(args),
         Command::Bench(args) => bench::run(args),

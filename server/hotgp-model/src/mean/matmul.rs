@@ -111,6 +111,7 @@ impl CustomOp2 for MatMul {
 }
 
 /// `a · b` through [`MatMul`] (tracked by autograd).
+#[cfg(test)]
 pub(crate) fn mm(a: &Tensor, b: &Tensor, par: Par) -> candle_core::Result<Tensor> {
     a.apply_op2(b, MatMul { par })
 }

@@ -179,3 +179,39 @@ impl CustomOp1 for SoftClamp {
         Ok(Some(chain(arg, grad, "hotgp soft clamp grad", d)?))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> candle_core::Result<f64> {
+        (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()
+    }
+
+    #[test]
+    fn fused_ops_match_candle_composites_forward_and_backward() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_vec((0..12).map(|i| (i as f64 * 1.3).sin() * 3.0).collect(), (4, 3), &dev)?;
+        let w = Var::from_vec((0..15).map(|i| (i as f64 * 0.7).cos()).collect(), (3, 5), &dev)?;
+        let b = Var::from_vec((0..5).map(|i| i as f64 - 2.0).collect(), 5, &dev)?;
+        let wt = Tensor::from_vec((0..20).map(|i| (i as f64).sin()).collect(), (4, 5), &dev)?;
+        let (min, max) = (-1.0, 0.5);
+        let ours = x.apply_op3(&w, &b, Linear { par: Par::Seq })?.apply_op1(Silu)?;
+        let ours = ours.apply_op1(SoftClamp { min, max })?;
+        let sp = |t: &Tensor| -> candle_core::Result<Tensor> { (t.exp()? + 1.0)?.log() };
+        let theirs = x.matmul(&w)?.broadcast_add(&b)?.silu()?;
+        let upper = sp(&theirs.affine(-1.0, max)?)?.affine(-1.0, max)?;
+        let theirs = sp(&upper.affine(1.0, -min)?)?.affine(1.0, min)?;
+        assert!(max_diff(&ours, &theirs)? < 1e-13);
+        let g1 = (ours * &wt)?.sum_all()?.backward()?;
+        let g2 = (theirs * &wt)?.sum_all()?.backward()?;
+        for v in [&x, &w, &b] {
+            let (Some(a), Some(c)) = (g1.get(v.as_tensor()), g2.get(v.as_tensor())) else {
+                panic!("missing gradient");
+            };
+            assert!(max_diff(a, c)? < 1e-12, "gradient differs by {}", max_diff(a, c)?);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,53 @@
+# HOT-GP model server: set-up, the main job, tests and benchmarks.
+# `make demo` and `make test` each do all set-up on a fresh machine.
+
+PY := .venv/bin/python
+STAMP := .venv/.installed
+CARGO ?= cargo
+
+.PHONY: setup build demo test test-rust test-python lint bench quality clean
+
+$(STAMP): requirements-dev.txt
+	python3 -m venv .venv
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements-dev.txt
+	touch $(STAMP)
+
+setup: $(STAMP) build
+
+build:
+	$(CARGO) build --release --workspace
+
+# Main job (until the training loop lands): fit the model on a synthetic task and show
+# what each rollout rule does.
+demo: setup
+	./target/release/hotgp-tool demo
+
+lint: $(STAMP)
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
+	$(PY) -m ruff check tests bench
+	$(PY) -m ruff format --check tests bench
+
+test-rust:
+	$(CARGO) test --release --workspace
+
+test-python: setup
+	HOTGP_TOOL=$(CURDIR)/target/release/hotgp-tool $(PY) -m pytest -q tests
+
+test: setup lint test-rust test-python
+
+# Benchmarks (not tests): this crate vs GPyTorch and the reference layout, as ratios.
+bench: setup
+	mkdir -p runs
+	./target/release/hotgp-tool bench --out runs/bench_rust.json
+	$(PY) bench/gpytorch_bench.py --out runs/bench_gpytorch.json
+	$(PY) bench/report.py runs/bench_rust.json runs/bench_gpytorch.json
+
+# Model quality on Reacher-v5 and HalfCheetah-v5 vs a skilled GPyTorch user.
+quality: setup
+	$(PY) bench/quality/compare.py
+
+clean:
+	$(CARGO) clean
+	rm -rf .venv runs
