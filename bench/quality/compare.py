@@ -184,6 +184,7 @@ def fit_gpytorch(
         gp_epochs=gp_epochs,
         gp_lr=gp_lr,
         nn_weight_decay=NN_WEIGHT_DECAY.get(task, DEFAULT_WEIGHT_DECAY),
+        verbose=True,
     )
     model = gpytorch_skilled.fit(train, cfg, seed)
     mean, cov, nn_mean, nn_var = model.predict(test["states"], test["actions"])

@@ -41,6 +41,8 @@ class Config:
     """Width of each of the 4 hidden layers of the NN mean."""
     layers: int = 4
     """Number of hidden layers."""
+    nn_zscore_targets: bool = True
+    """Train the NN on per-output z-scored targets (False: raw targets, as the reference)."""
     nn_lr: float = 1e-3
     """Adam learning rate of the NN."""
     nn_weight_decay: float = 5e-5
@@ -69,6 +71,8 @@ class Config:
     """Floor of the initial per-output noise, as a share of the z-scored target variance."""
     max_noise_fraction: float = 0.9
     """Cap of the initial per-output noise, as a share of the z-scored target variance."""
+    verbose: bool = False
+    """Print the GP loss every ``TRACE_EVERY`` epochs."""
 
 
 @dataclass
@@ -259,6 +263,8 @@ def train_gp(
             total += loss.item() * len(b)
         if epoch % TRACE_EVERY == 0 or epoch == cfg.gp_epochs - 1:
             trace.append(total / len(x))
+            if cfg.verbose:
+                print(f"  GP epoch {epoch + 1}/{cfg.gp_epochs}: loss {trace[-1]:.4f}", flush=True)
     model.eval()
     lik.eval()
     return trace
@@ -286,14 +292,18 @@ class SkilledModel:
         self.x_std = np.where(std < MIN_STD, 1.0, std)
         x = (xa - self.x_mean) / self.x_std
         y = _targets(states, next_states, rewards)
+        self.y_mean = np.zeros(y.shape[1])
+        self.y_std = np.ones(y.shape[1])
+        if cfg.nn_zscore_targets:
+            y_std = y.std(0, ddof=1)
+            self.y_mean, self.y_std = y.mean(0), np.where(y_std < MIN_STD, 1.0, y_std)
         x32 = torch.as_tensor(x, dtype=torch.float32)
-        y32 = torch.as_tensor(y, dtype=torch.float32)
+        y32 = torch.as_tensor((y - self.y_mean) / self.y_std, dtype=torch.float32)
         self.net, train_idx, epochs = train_nn(x32, y32, cfg, gen)
         t1 = time.perf_counter()
 
         idx = rng.choice(train_idx.numpy(), size=min(cfg.gp_points, len(train_idx)), replace=False)
-        with torch.no_grad():
-            resid = y[idx] - self.net(x32[idx])[0].double().numpy()
+        resid = y[idx] - self._nn(x[idx])[0]
         self.e_mean = resid.mean(0)
         e_std = resid.std(0, ddof=1)
         self.e_std = np.where(e_std < MIN_STD, 1.0, e_std)
@@ -307,6 +317,13 @@ class SkilledModel:
         self.gp_inputs = xg
         return self
 
+    def _nn(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """NN mean and variance heads at normalized inputs, in raw target units."""
+        with torch.no_grad():
+            mean, logvar = self.net(torch.as_tensor(x, dtype=torch.float32))
+        mean = mean.double().numpy() * self.y_std + self.y_mean
+        return mean, torch.exp(logvar).double().numpy() * self.y_std**2
+
     def _latents(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-latent marginal mean and variance at x (QxN each), in z-scored units."""
         base = self.gp.variational_strategy.base_variational_strategy
@@ -316,9 +333,8 @@ class SkilledModel:
     def predict(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, ...]:
         """Return (mean NxT, cov NxTxT, nn_mean NxT, nn_var NxT) in raw target units."""
         x = (np.concatenate([states, actions], axis=1) - self.x_mean) / self.x_std
+        nn_mean, nn_var = self._nn(x)
         with torch.no_grad():
-            nn_mean, nn_logvar = self.net(torch.as_tensor(x, dtype=torch.float32))
-            nn_mean, nn_var = nn_mean.double().numpy(), torch.exp(nn_logvar).double().numpy()
             means, variances = [], []
             x64 = torch.as_tensor(x, dtype=torch.float64)
             for start in range(0, len(x64), 500):

@@ -30,7 +30,10 @@ fn main() -> Result<(), hotgp_model::ModelError> {
 
     // Training steps: best of 5 one-epoch fits over `steps` batches of 256 (plus one
     // validation pass over 256 rows each).
-    let cfg = MlpConfig { max_epochs: 1, ..MlpConfig::default() };
+    let cfg = MlpConfig {
+        max_epochs: 1,
+        ..MlpConfig::default()
+    };
     let mut net = GaussianMlp::new(d, t, &cfg, 1)?;
     let train: Vec<usize> = (0..256 * steps).collect();
     let val: Vec<usize> = (n - 256..n).collect();
@@ -56,10 +59,18 @@ fn main() -> Result<(), hotgp_model::ModelError> {
             std::hint::black_box(net.predict(xs)?);
             s = s.min(t0.elapsed().as_secs_f64());
         }
-        println!("predict {rows:>6} rows (mean+logvar): {:.3e} rows/s ({:.1} ms), rayon threads {}", rows as f64 / s, s * 1e3, rayon::current_num_threads());
+        println!(
+            "predict {rows:>6} rows (mean+logvar): {:.3e} rows/s ({:.1} ms), rayon threads {}",
+            rows as f64 / s,
+            s * 1e3,
+            rayon::current_num_threads()
+        );
     }
 
-    let ecfg = EnsembleConfig { mlp: cfg, ..EnsembleConfig::default() };
+    let ecfg = EnsembleConfig {
+        mlp: cfg,
+        ..EnsembleConfig::default()
+    };
     let mut ens = GaussianEnsemble::new(d, t, &ecfg, 2)?;
     let t0 = Instant::now();
     ens.fit(x.as_ref(), y.as_ref(), &train, &val, &mut rng)?;

@@ -86,17 +86,9 @@ impl Matern52 {
     pub fn matrix(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>, same: bool) -> KernelEval {
         let mut k = self.sq_dist(a, b, same);
         let mut psi = Mat::<f64>::zeros(k.nrows(), k.ncols());
-        let s = self.scale;
         for j in 0..k.ncols() {
-            let kc = k.col_as_slice_mut(j);
-            let pc = psi.col_as_slice_mut(j);
-            for (kv, pv) in kc.iter_mut().zip(pc.iter_mut()) {
-                let r = kv.sqrt();
-                let e = (-SQRT5 * r).exp();
-                let t = 1.0 + SQRT5 * r;
-                *pv = (5.0 / 3.0) * t * e;
-                *kv = s * (t + (5.0 / 3.0) * r * r) * e;
-            }
+            let op = Fill { r2: k.col_as_slice_mut(j), psi: Some(psi.col_as_slice_mut(j)), scale: self.scale };
+            pulp::Arch::new().dispatch(op);
         }
         KernelEval { k, psi }
     }
@@ -104,12 +96,8 @@ impl Matern52 {
     /// The kernel matrix alone (prediction path: skips $\psi$).
     pub fn matrix_only(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
         let mut k = self.sq_dist(a, b, false);
-        let s = self.scale;
         for j in 0..k.ncols() {
-            for kv in k.col_as_slice_mut(j) {
-                let r = kv.sqrt();
-                *kv = s * (1.0 + SQRT5 * r + (5.0 / 3.0) * r * r) * (-SQRT5 * r).exp();
-            }
+            pulp::Arch::new().dispatch(Fill { r2: k.col_as_slice_mut(j), psi: None, scale: self.scale });
         }
         k
     }
@@ -173,8 +161,96 @@ impl Matern52 {
     }
 }
 
+/// Turns squared distances into kernel values (and optionally $\psi$) in place. Runs
+/// under pulp's runtime ISA dispatch so the loop, with its branch-free [`exp_neg`], is
+/// vectorized for the CPU at hand (AVX-512/AVX2) instead of calling libm per element.
+struct Fill<'a> {
+    r2: &'a mut [f64],
+    psi: Option<&'a mut [f64]>,
+    scale: f64,
+}
+
+impl pulp::WithSimd for Fill<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let s = self.scale;
+        match self.psi {
+            Some(psi) => {
+                for (kv, pv) in self.r2.iter_mut().zip(psi.iter_mut()) {
+                    let r = kv.sqrt();
+                    let e = exp_neg(SQRT5 * r);
+                    let t = 1.0 + SQRT5 * r;
+                    *pv = (5.0 / 3.0) * t * e;
+                    *kv = s * (t + (5.0 / 3.0) * r * r) * e;
+                }
+            }
+            None => {
+                for kv in self.r2.iter_mut() {
+                    let r = kv.sqrt();
+                    *kv = s * (1.0 + SQRT5 * r + (5.0 / 3.0) * r * r) * exp_neg(SQRT5 * r);
+                }
+            }
+        }
+    }
+}
+
+/// $e^{-x}$ for $x \ge 0$, branch-free so it vectorizes: Cody–Waite reduction
+/// $-x = n\ln 2 + f$, $|f| \le \ln 2/2$, a degree-13 Taylor polynomial for $e^f$
+/// (truncation error below $2\cdot 10^{-17}$ relative), and $2^n$ built in the exponent
+/// bits. Arguments past 700 return 0 (true value below $10^{-304}$).
+#[inline(always)]
+pub fn exp_neg(x: f64) -> f64 {
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    const INV_LN2: f64 = std::f64::consts::LOG2_E;
+    let xc = x.min(700.0);
+    let n = (-xc * INV_LN2).round();
+    let f = (-xc - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.0 / 6_227_020_800.0;
+    for c in [
+        1.0 / 479_001_600.0,
+        1.0 / 39_916_800.0,
+        1.0 / 3_628_800.0,
+        1.0 / 362_880.0,
+        1.0 / 40_320.0,
+        1.0 / 5_040.0,
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ] {
+        p = p * f + c;
+    }
+    let scale = f64::from_bits(((n as i64 + 1023) as u64) << 52);
+    let v = p * scale;
+    if x > 700.0 {
+        0.0
+    } else {
+        v
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn exp_neg_matches_libm_to_a_few_ulps() {
+        let mut worst = 0.0f64;
+        for i in 0..200_000 {
+            let x = i as f64 * 3.5e-3;
+            let (a, b) = (exp_neg(x), (-x).exp());
+            worst = worst.max(((a - b) / b).abs());
+        }
+        assert!(worst < 4e-16, "worst relative error {worst:e}");
+        assert_eq!(exp_neg(800.0), 0.0);
+        assert!(exp_neg(705.0) < 1e-300);
+        assert_eq!(exp_neg(0.0), 1.0);
+    }
+
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;

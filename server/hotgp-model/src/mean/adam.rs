@@ -23,7 +23,11 @@ pub(crate) struct Adam {
 impl Adam {
     /// Zero moments for `n` parameters.
     pub fn new(n: usize) -> Self {
-        Self { m: vec![0.0; n], v: vec![0.0; n], step: 0 }
+        Self {
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            step: 0,
+        }
     }
 
     /// One Adam step on `params` given `grad` (same length), learning rate `lr`, coupled
@@ -58,8 +62,7 @@ mod tests {
         let g2 = 0.5 + 0.1 * p[0];
         let m = BETA1 * 0.1 * 0.6 + 0.1 * g2;
         let v = BETA2 * 0.001 * 0.36 + 0.001 * g2 * g2;
-        let expect = p[0] - 0.01 / (1.0 - BETA1 * BETA1) * m
-            / (v.sqrt() / (1.0 - BETA2 * BETA2).sqrt() + EPS);
+        let expect = p[0] - 0.01 / (1.0 - BETA1 * BETA1) * m / (v.sqrt() / (1.0 - BETA2 * BETA2).sqrt() + EPS);
         a.update(&mut p, &[0.5], 0.01, 0.1);
         assert!((p[0] - expect).abs() < 1e-15, "{} vs {expect}", p[0]);
         assert_eq!(a.step, 2);

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::matmul::clear_upper_registers;
-use super::mlp::{GaussianMlp, MlpParams};
+use super::mlp::{GaussianMlp, MeanLogVar, MlpParams};
 use super::train::{check_data, EarlyStop, ValSet};
 use super::MlpConfig;
 use crate::{ModelError, Prediction};
@@ -29,7 +29,11 @@ pub struct EnsembleConfig {
 
 impl Default for EnsembleConfig {
     fn default() -> Self {
-        Self { members: 7, elites: 5, mlp: MlpConfig::default() }
+        Self {
+            members: 7,
+            elites: 5,
+            mlp: MlpConfig::default(),
+        }
     }
 }
 
@@ -102,7 +106,12 @@ impl GaussianEnsemble {
         let members = (0..cfg.members)
             .map(|_| GaussianMlp::new(d_in, d_out, &cfg.mlp, rng.random::<u64>()))
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(Self { cfg: cfg.clone(), members, elites: (0..cfg.elites).collect(), val_mse: vec![f64::NAN; cfg.members] })
+        Ok(Self {
+            cfg: cfg.clone(),
+            members,
+            elites: (0..cfg.elites).collect(),
+            val_mse: vec![f64::NAN; cfg.members],
+        })
     }
 
     /// The members.
@@ -197,7 +206,7 @@ impl GaussianEnsemble {
     }
 
     /// Every member's (mean, log-variance), each `n × T`.
-    pub fn predict_members(&self, x: MatRef<'_, f64>) -> Result<Vec<(Mat<f64>, Mat<f64>)>, ModelError> {
+    pub fn predict_members(&self, x: MatRef<'_, f64>) -> Result<Vec<MeanLogVar>, ModelError> {
         self.members.iter().map(|m| m.predict(x)).collect()
     }
 
@@ -220,10 +229,17 @@ impl GaussianEnsemble {
     /// `diag(exp(logvar))`.
     pub fn predict_assigned(&self, x: MatRef<'_, f64>, assignment: &[usize]) -> Result<Prediction, ModelError> {
         if assignment.len() != x.nrows() {
-            return Err(ModelError::Dimension { what: "assignment", expected: x.nrows(), got: assignment.len() });
+            return Err(ModelError::Dimension {
+                what: "assignment",
+                expected: x.nrows(),
+                got: assignment.len(),
+            });
         }
         if let Some(&bad) = assignment.iter().find(|&&k| k >= self.members.len()) {
-            return Err(ModelError::InvalidParameter { name: "assignment", reason: format!("member {bad} out of range") });
+            return Err(ModelError::InvalidParameter {
+                name: "assignment",
+                reason: format!("member {bad} out of range"),
+            });
         }
         let t = self.members[0].d_out();
         let mut pred = Prediction::zeros(x.nrows(), t);
@@ -262,7 +278,8 @@ impl GaussianEnsemble {
     /// Rebuilds an ensemble from [`Self::to_params`].
     pub fn from_params(p: EnsembleParams, cfg: &EnsembleConfig) -> Result<Self, ModelError> {
         let k = p.members.len();
-        if k != cfg.members || p.val_mse.len() != k || p.elites.len() != cfg.elites || p.elites.iter().any(|&e| e >= k) {
+        if k != cfg.members || p.val_mse.len() != k || p.elites.len() != cfg.elites || p.elites.iter().any(|&e| e >= k)
+        {
             return Err(ModelError::Snapshot(format!(
                 "ensemble of {k} members / elites {:?} does not match the configuration ({} / {})",
                 p.elites, cfg.members, cfg.elites
@@ -273,6 +290,145 @@ impl GaussianEnsemble {
             .into_iter()
             .map(|m| GaussianMlp::from_params(m, &cfg.mlp))
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(Self { cfg: cfg.clone(), members, elites: p.elites, val_mse: p.val_mse })
+        Ok(Self {
+            cfg: cfg.clone(),
+            members,
+            elites: p.elites,
+            val_mse: p.val_mse,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mean::split_train_val;
+    use rand_distr::StandardNormal;
+
+    fn data(n: usize, seed: u64) -> (Mat<f64>, Mat<f64>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let x = Mat::from_fn(n, 3, |_, _| rng.sample::<f64, _>(StandardNormal));
+        let y = Mat::from_fn(n, 2, |i, j| {
+            (x[(i, j)] + 0.5 * x[(i, 2)]).sin() + 0.1 * rng.sample::<f64, _>(StandardNormal)
+        });
+        (x, y)
+    }
+
+    type Fitted = (GaussianEnsemble, Mat<f64>, Mat<f64>, Vec<usize>, EnsembleReport);
+
+    fn fitted() -> Result<Fitted, ModelError> {
+        let cfg = EnsembleConfig {
+            mlp: MlpConfig {
+                hidden: 32,
+                layers: 2,
+                ..MlpConfig::default()
+            },
+            ..Default::default()
+        };
+        let (x, y) = data(600, 1);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let (tr, va) = split_train_val(600, 0.2, &mut rng);
+        let mut ens = GaussianEnsemble::new(3, 2, &cfg, 3)?;
+        let rep = ens.fit(x.as_ref(), y.as_ref(), &tr, &va, &mut rng)?;
+        Ok((ens, x, y, va, rep))
+    }
+
+    #[test]
+    fn elites_are_the_members_with_lowest_validation_mse() -> Result<(), ModelError> {
+        let (ens, x, y, va, rep) = fitted()?;
+        assert!(rep.epochs < 500 && rep.best_epoch >= 1 && rep.epochs == rep.best_epoch + 5);
+        let scores: Vec<f64> = ens
+            .members()
+            .iter()
+            .map(|m| m.validation_mse(x.as_ref(), y.as_ref(), &va))
+            .collect::<Result<_, _>>()?;
+        // The recorded scores are those of the kept weights, and the members differ.
+        assert_eq!(scores, ens.member_val_mse());
+        assert!(scores.windows(2).all(|w| w[0] != w[1]));
+        let elites = ens.elites();
+        assert_eq!(elites.len(), 5);
+        let worst_elite = elites.iter().map(|&k| scores[k]).fold(f64::MIN, f64::max);
+        for k in (0..7).filter(|k| !elites.contains(k)) {
+            assert!(
+                scores[k] > worst_elite,
+                "member {k} ({}) beats an elite ({worst_elite})",
+                scores[k]
+            );
+        }
+        assert!(elites.windows(2).all(|w| scores[w[0]] <= scores[w[1]]));
+        assert_eq!(rep.elites, elites);
+        Ok(())
+    }
+
+    /// For each row, the member whose own prediction it is (exactly one must match).
+    fn owners(ens: &GaussianEnsemble, x: MatRef<'_, f64>, p: &Prediction) -> Result<Vec<usize>, ModelError> {
+        let all = ens.predict_members(x)?;
+        let t = p.t;
+        (0..p.n)
+            .map(|i| {
+                let hits: Vec<usize> = (0..all.len())
+                    .filter(|&k| {
+                        (0..t).all(|j| {
+                            (all[k].0[(i, j)] - p.mean_of(i)[j]).abs() < 1e-12
+                                && (all[k].1[(i, j)].exp() - p.cov_of(i)[j * t + j]).abs() < 1e-12
+                        })
+                    })
+                    .collect();
+                match hits.as_slice() {
+                    [k] => Ok(*k),
+                    _ => Err(ModelError::Network(format!("row {i} matches members {hits:?}"))),
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn random_elite_uses_only_elites_and_splits_the_batch_equally() -> Result<(), ModelError> {
+        let (ens, _, _, _, _) = fitted()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for n in [500, 503] {
+            let (xq, _) = data(n, 10 + n as u64);
+            let p = ens.predict_random_elite(xq.as_ref(), &mut rng)?;
+            // Diagonal covariance.
+            for i in 0..n {
+                let c = p.cov_of(i);
+                assert!(c[1] == 0.0 && c[2] == 0.0 && c[0] > 0.0 && c[3] > 0.0);
+            }
+            let own = owners(&ens, xq.as_ref(), &p)?;
+            let mut counts = [0usize; 7];
+            for &k in &own {
+                counts[k] += 1;
+            }
+            for (k, c) in counts.iter().enumerate() {
+                let expect = if ens.elites().contains(&k) {
+                    n / 5..=n.div_ceil(5)
+                } else {
+                    0..=0
+                };
+                assert!(expect.contains(c), "n {n}: member {k} got {c} rows");
+            }
+        }
+        // The assignment is a random permutation: two draws differ.
+        let a = ens.elite_assignment(500, &mut rng);
+        assert_ne!(a, ens.elite_assignment(500, &mut rng));
+        Ok(())
+    }
+
+    #[test]
+    fn snapshot_round_trip_gives_identical_predictions() -> Result<(), ModelError> {
+        let (ens, x, _, _, _) = fitted()?;
+        let bytes = postcard::to_allocvec(&ens.to_params()).map_err(|e| ModelError::Snapshot(e.to_string()))?;
+        let p: EnsembleParams = postcard::from_bytes(&bytes).map_err(|e| ModelError::Snapshot(e.to_string()))?;
+        let cfg = EnsembleConfig {
+            mlp: ens.members()[0].config().clone(),
+            ..Default::default()
+        };
+        let back = GaussianEnsemble::from_params(p, &cfg)?;
+        assert_eq!(back.elites(), ens.elites());
+        let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(5), ChaCha8Rng::seed_from_u64(5));
+        assert!(ens.predict_random_elite(x.as_ref(), &mut r1)? == back.predict_random_elite(x.as_ref(), &mut r2)?);
+        let wrong = EnsembleConfig { elites: 3, ..cfg };
+        assert!(GaussianEnsemble::from_params(ens.to_params(), &wrong).is_err());
+        Ok(())
     }
 }

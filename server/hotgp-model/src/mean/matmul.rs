@@ -64,7 +64,9 @@ pub(crate) fn operand<'a>(s: &'a [f64], l: &Layout) -> candle_core::Result<(Oper
     if (sr == 1 || r == 1) && (sc == r || c == 1) {
         return Ok((Operand::ColMajor(&s[o..o + len]), r, c));
     }
-    let gathered = (0..r).flat_map(|i| (0..c).map(move |j| s[o + i * sr + j * sc])).collect();
+    let gathered = (0..r)
+        .flat_map(|i| (0..c).map(move |j| s[o + i * sr + j * sc]))
+        .collect();
     Ok((Operand::RowMajor(Cow::Owned(gathered)), r, c))
 }
 

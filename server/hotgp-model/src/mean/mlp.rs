@@ -21,6 +21,9 @@ const PREDICT_CHUNK: usize = 256;
 /// (`PAR_ELEMWISE_MIN` in candle-core 0.11.1 `cpu_backend/utils.rs`).
 const PAR_ELEMWISE_MIN: usize = 64 * 1024 - 1;
 
+/// Mean and log-variance at `n` inputs, each `n × T`.
+pub type MeanLogVar = (Mat<f64>, Mat<f64>);
+
 /// MLP `D → layers × hidden (SiLU) → (μ, log σ²)` of a heteroscedastic Gaussian over `T`
 /// outputs, with its Adam state (kept across fits for warm starts).
 ///
@@ -88,7 +91,10 @@ pub struct MlpParams {
 }
 
 fn invalid(name: &'static str, reason: impl Into<String>) -> ModelError {
-    ModelError::InvalidParameter { name, reason: reason.into() }
+    ModelError::InvalidParameter {
+        name,
+        reason: reason.into(),
+    }
 }
 
 fn layer_shapes(d_in: usize, d_out: usize, cfg: &MlpConfig) -> Vec<(usize, usize)> {
@@ -110,7 +116,7 @@ fn check_config(d_in: usize, d_out: usize, cfg: &MlpConfig) -> Result<(), ModelE
     if cfg.hidden == 0 || cfg.layers == 0 || cfg.batch_size == 0 {
         return Err(invalid("hidden/layers/batch_size", "must be positive"));
     }
-    if !(cfg.min_logvar < cfg.max_logvar) {
+    if cfg.min_logvar.partial_cmp(&cfg.max_logvar) != Some(std::cmp::Ordering::Less) {
         return Err(invalid("min_logvar", "must be below max_logvar"));
     }
     Ok(())
@@ -123,10 +129,7 @@ pub(crate) fn soft_clamp(lv: &Tensor, min: f64, max: f64) -> candle_core::Result
 }
 
 /// Rows `rows` of `x` as a row-major `rows.len() × ncols` tensor.
-pub(crate) fn gather(
-    x: MatRef<'_, f64>,
-    rows: impl ExactSizeIterator<Item = usize>,
-) -> candle_core::Result<Tensor> {
+pub(crate) fn gather(x: MatRef<'_, f64>, rows: impl ExactSizeIterator<Item = usize>) -> candle_core::Result<Tensor> {
     let (n, d) = (rows.len(), x.ncols());
     let mut buf = Vec::with_capacity(n * d);
     for i in rows {
@@ -178,7 +181,15 @@ impl GaussianMlp {
         params: Vec<f64>,
         adam: Adam,
     ) -> Result<Self, ModelError> {
-        let mut s = Self { cfg, d_in, d_out, shapes, params, adam, cache: Vec::new() };
+        let mut s = Self {
+            cfg,
+            d_in,
+            d_out,
+            shapes,
+            params,
+            adam,
+            cache: Vec::new(),
+        };
         s.refresh()?;
         Ok(s)
     }
@@ -250,7 +261,11 @@ impl GaussianMlp {
 
     fn check_input(&self, x: MatRef<'_, f64>) -> Result<(), ModelError> {
         if x.ncols() != self.d_in {
-            return Err(ModelError::Dimension { what: "x columns", expected: self.d_in, got: x.ncols() });
+            return Err(ModelError::Dimension {
+                what: "x columns",
+                expected: self.d_in,
+                got: x.ncols(),
+            });
         }
         Ok(())
     }
@@ -280,9 +295,15 @@ impl GaussianMlp {
         let chunk = (PAR_ELEMWISE_MIN / widest).clamp(1, PREDICT_CHUNK);
         let starts: Vec<usize> = (0..n).step_by(chunk).collect();
         let parts: Vec<(Vec<f64>, Option<Vec<f64>>)> = if starts.len() > 1 {
-            starts.par_iter().map(|&r0| self.run_chunk(x, r0, chunk.min(n - r0), with_lv)).collect::<Result<_, _>>()?
+            starts
+                .par_iter()
+                .map(|&r0| self.run_chunk(x, r0, chunk.min(n - r0), with_lv))
+                .collect::<Result<_, _>>()?
         } else {
-            starts.iter().map(|&r0| self.run_chunk(x, r0, n - r0, with_lv)).collect::<Result<_, _>>()?
+            starts
+                .iter()
+                .map(|&r0| self.run_chunk(x, r0, n - r0, with_lv))
+                .collect::<Result<_, _>>()?
         };
         let mut mean = Mat::zeros(n, t);
         let mut logvar = with_lv.then(|| Mat::zeros(n, t));
@@ -298,7 +319,7 @@ impl GaussianMlp {
     /// Mean and (soft-clamped) log-variance, each `n × T`, at the rows of `x` (`n × D`).
     /// Runs in chunks of 256 rows (fewer if a layer is wider than 255), each on one
     /// thread, the chunks spread over the global rayon pool.
-    pub fn predict(&self, x: MatRef<'_, f64>) -> Result<(Mat<f64>, Mat<f64>), ModelError> {
+    pub fn predict(&self, x: MatRef<'_, f64>) -> Result<MeanLogVar, ModelError> {
         let (mean, lv) = self.run(x, true)?;
         let lv = lv.ok_or_else(|| ModelError::Network("log-variance head missing".into()))?;
         Ok((mean, lv))
@@ -334,12 +355,20 @@ impl GaussianMlp {
             )));
         }
         let n: usize = shapes.iter().map(|&(fi, fo)| fi * fo + fo).sum();
-        for (what, len) in [("weights", p.weights.len()), ("adam_m", p.adam_m.len()), ("adam_v", p.adam_v.len())] {
+        for (what, len) in [
+            ("weights", p.weights.len()),
+            ("adam_m", p.adam_m.len()),
+            ("adam_v", p.adam_v.len()),
+        ] {
             if len != n {
                 return Err(ModelError::Snapshot(format!("{what} has {len} values, expected {n}")));
             }
         }
-        let adam = Adam { m: p.adam_m, v: p.adam_v, step: p.adam_step };
+        let adam = Adam {
+            m: p.adam_m,
+            v: p.adam_v,
+            step: p.adam_step,
+        };
         Self::assemble(cfg.clone(), p.d_in, p.d_out, shapes, p.weights, adam)
     }
 }
@@ -349,7 +378,11 @@ mod tests {
     use super::*;
 
     fn small_cfg() -> MlpConfig {
-        MlpConfig { hidden: 16, layers: 2, ..MlpConfig::default() }
+        MlpConfig {
+            hidden: 16,
+            layers: 2,
+            ..MlpConfig::default()
+        }
     }
 
     fn inputs(n: usize, d: usize, seed: u64) -> Mat<f64> {
@@ -360,7 +393,19 @@ mod tests {
     #[test]
     fn soft_clamp_bounds_extreme_preactivations() -> Result<(), ModelError> {
         let (min, max) = (-10.0, 0.5);
-        let raw = [-1e300, -1e6, -50.0, -10.0, 0.0, 0.5, 3.0, 1e6, 1e300, f64::INFINITY, f64::NEG_INFINITY];
+        let raw = [
+            -1e300,
+            -1e6,
+            -50.0,
+            -10.0,
+            0.0,
+            0.5,
+            3.0,
+            1e6,
+            1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ];
         let t = Tensor::from_slice(&raw, raw.len(), &Device::Cpu)?;
         let out = soft_clamp(&t, min, max)?.to_vec1::<f64>()?;
         // The double softplus of the reference overshoots max by at most log(1 + e^{min−max}).
@@ -369,8 +414,12 @@ mod tests {
             assert!(o.is_finite() && (min..=top).contains(&o), "clamp({r}) = {o}");
         }
         assert!((out[0] - min).abs() < 1e-12 && (out[8] - top).abs() < 1e-12);
-        // Inside the band it is close to the identity.
-        assert!((out[4] - 0.0).abs() < 0.3 && (out[3] - (-10.0)).abs() < 0.7);
+        // Elsewhere it is the reference formula, evaluated independently here.
+        let sp = |t: f64| (1.0 + t.exp()).ln();
+        for (&r, &o) in raw.iter().zip(&out).skip(2).take(5) {
+            let expect = min + sp(max - sp(max - r) - min);
+            assert!((o - expect).abs() < 1e-12, "clamp({r}) = {o}, expected {expect}");
+        }
         Ok(())
     }
 

@@ -6,13 +6,19 @@
 //! * [`GaussianEnsemble`]: bootstrap ensemble of [`GaussianMlp`]s with elites and the
 //!   "random elite per row" propagation of MBPO.
 //!
-//! Threads: candle's own matmul reads its thread count from `RAYON_NUM_THREADS` (or the
-//! physical core count) on every call, a process-wide setting. We bypass it: every
-//! matrix product goes through a custom candle op ([`matmul`]) that calls faer's GEMM
-//! with a per-call [`faer::Par`], so training steps run on one thread and large
-//! prediction batches on the global rayon pool, without touching any global state.
-//! Candle's element-wise kernels only go parallel above 64k elements (its own pool),
-//! which a training batch of 256 × 200 stays below.
+//! Speed and threads (measured on this 2-core machine, see `examples/mlp_bench.rs`):
+//!
+//! * candle's own matmul takes its thread count from `RAYON_NUM_THREADS` (else the
+//!   physical core count) on every call, a process-wide setting, and its element-wise
+//!   kernels hand tensors of ≥ 64k values to a spinning pool of their own, sized once.
+//!   We use neither: every product goes through fused custom ops (`ops.rs`: linear layer
+//!   with bias, SiLU, soft clamp, each with its backward) that call faer's GEMM with a
+//!   per-call `faer::Par`. Training steps run `Par::Seq` on the calling thread;
+//!   prediction splits the rows into chunks of ≤ 256 (below the 64k threshold) and
+//!   spreads the chunks over the global rayon pool. No global state is touched.
+//! * The AVX-512 GEMM kernels return with the upper vector-register state dirty, which
+//!   made every later libm `exp` of the same thread ~50× slower; the ops issue
+//!   `vzeroupper` after each GEMM.
 
 mod adam;
 pub mod ensemble;
@@ -22,7 +28,7 @@ mod ops;
 mod train;
 
 pub use ensemble::{EnsembleConfig, EnsembleParams, EnsembleReport, GaussianEnsemble};
-pub use mlp::{GaussianMlp, MlpParams, MlpReport};
+pub use mlp::{GaussianMlp, MeanLogVar, MlpParams, MlpReport};
 
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;

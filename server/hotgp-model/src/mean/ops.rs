@@ -69,9 +69,37 @@ impl CustomOp3 for Linear {
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let mm = MatMul { par: self.par };
-        let gx = if x.track_op() { Some(grad.apply_op2_no_bwd(&w.t()?, &mm)?) } else { None };
+        let gx = if x.track_op() {
+            Some(grad.apply_op2_no_bwd(&w.t()?, &mm)?)
+        } else {
+            None
+        };
         let gw = x.t()?.apply_op2_no_bwd(grad, &mm)?;
-        Ok((gx, Some(gw), Some(grad.sum(0)?)))
+        Ok((gx, Some(gw), Some(grad.apply_op1_no_bwd(&ColumnSums)?)))
+    }
+}
+
+/// Column sums of a 2-D f64 tensor (the bias gradient), one row-major pass.
+struct ColumnSums;
+
+impl CustomOp1 for ColumnSums {
+    fn name(&self) -> &'static str {
+        "hotgp-column-sums"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let CpuStorage::F64(v) = s else {
+            bail!("hotgp column sums: only f64 is supported");
+        };
+        let (g, n, m) = operand(v, l)?;
+        let g = g.view(n, m);
+        let mut out = vec![0.0; m];
+        for i in 0..n {
+            for (j, o) in out.iter_mut().enumerate() {
+                *o += g[(i, j)];
+            }
+        }
+        Ok((CpuStorage::F64(out), Shape::from(m)))
     }
 }
 
@@ -135,12 +163,46 @@ impl CustomOp1 for Silu {
         map1(s, l, "hotgp silu", |z| z / (1.0 + (-z).exp()))
     }
 
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let d = |z: f64| {
-            let s = sigmoid(z);
-            s * (1.0 + z * (1.0 - s))
-        };
-        Ok(Some(chain(arg, grad, "hotgp silu grad", d)?))
+    /// `silu'(z) = σ(z) · (1 + z · (1 − σ(z)))`, with `σ(z) = silu(z) / z` read off the
+    /// forward result (no second `exp`).
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(arg.apply_op3_no_bwd(res, &grad.contiguous()?, &SiluGrad)?))
+    }
+}
+
+/// `grad ⊙ silu'(z)` from `z`, `silu(z)` and `grad`.
+struct SiluGrad;
+
+impl CustomOp3 for SiluGrad {
+    fn name(&self) -> &'static str {
+        "hotgp-silu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let z = values(s1, l1, "hotgp silu grad")?;
+        let y = values(s2, l2, "hotgp silu grad")?;
+        let g = values(s3, l3, "hotgp silu grad")?;
+        if z.len() != y.len() || z.len() != g.len() {
+            bail!("hotgp silu grad: sizes differ");
+        }
+        let out = z
+            .iter()
+            .zip(y)
+            .zip(g)
+            .map(|((&z, &y), &g)| {
+                let s = if z == 0.0 { 0.5 } else { y / z };
+                g * s * (1.0 + z * (1.0 - s))
+            })
+            .collect();
+        Ok((CpuStorage::F64(out), l1.shape().clone()))
     }
 }
 

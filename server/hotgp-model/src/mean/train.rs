@@ -28,13 +28,25 @@ pub(crate) fn check_data(
     val: &[usize],
 ) -> Result<(), ModelError> {
     if x.ncols() != d_in {
-        return Err(ModelError::Dimension { what: "x columns", expected: d_in, got: x.ncols() });
+        return Err(ModelError::Dimension {
+            what: "x columns",
+            expected: d_in,
+            got: x.ncols(),
+        });
     }
     if y.ncols() != d_out {
-        return Err(ModelError::Dimension { what: "y columns", expected: d_out, got: y.ncols() });
+        return Err(ModelError::Dimension {
+            what: "y columns",
+            expected: d_out,
+            got: y.ncols(),
+        });
     }
     if y.nrows() != x.nrows() {
-        return Err(ModelError::Dimension { what: "y rows", expected: x.nrows(), got: y.nrows() });
+        return Err(ModelError::Dimension {
+            what: "y rows",
+            expected: x.nrows(),
+            got: y.nrows(),
+        });
     }
     if train.is_empty() {
         return Err(ModelError::NotEnoughData { needed: 1, have: 0 });
@@ -85,12 +97,21 @@ pub(crate) struct EarlyStop {
 impl EarlyStop {
     /// Baseline `initial` (the scores before the first epoch).
     pub fn new(initial: &[f64], cfg: &MlpConfig) -> Self {
-        Self { best: initial.to_vec(), since: 0, patience: cfg.patience, threshold: cfg.min_rel_improvement }
+        Self {
+            best: initial.to_vec(),
+            since: 0,
+            patience: cfg.patience,
+            threshold: cfg.min_rel_improvement,
+        }
     }
 
     /// Records an epoch's scores; true if it improved.
     pub fn update(&mut self, scores: &[f64]) -> bool {
-        let improved = self.best.iter().zip(scores).any(|(&b, &s)| (b - s) / b.abs() > self.threshold);
+        let improved = self
+            .best
+            .iter()
+            .zip(scores)
+            .any(|(&b, &s)| (b - s) / b.abs() > self.threshold);
         if improved {
             for (b, &s) in self.best.iter_mut().zip(scores) {
                 *b = b.min(s);
@@ -146,7 +167,8 @@ impl GaussianMlp {
         let xb = gather(x, rows.iter().copied())?;
         let yb = gather(y, rows.iter().copied())?;
         let (loss, grad) = self.loss_and_grad(&xb, &yb)?;
-        self.adam.update(&mut self.params, &grad, self.cfg.lr, self.cfg.weight_decay);
+        self.adam
+            .update(&mut self.params, &grad, self.cfg.lr, self.cfg.weight_decay);
         Ok(loss)
     }
 
@@ -165,12 +187,7 @@ impl GaussianMlp {
     }
 
     /// MSE of the mean head on rows `rows` of (`x`, `y`), as early stopping scores it.
-    pub fn validation_mse(
-        &self,
-        x: MatRef<'_, f64>,
-        y: MatRef<'_, f64>,
-        rows: &[usize],
-    ) -> Result<f64, ModelError> {
+    pub fn validation_mse(&self, x: MatRef<'_, f64>, y: MatRef<'_, f64>, rows: &[usize]) -> Result<f64, ModelError> {
         self.val_mse(&ValSet::new(x, y, rows))
     }
 
@@ -241,7 +258,11 @@ mod tests {
 
     #[test]
     fn nll_gradient_matches_central_differences() -> Result<(), ModelError> {
-        let cfg = MlpConfig { hidden: 6, layers: 2, ..MlpConfig::default() };
+        let cfg = MlpConfig {
+            hidden: 6,
+            layers: 2,
+            ..MlpConfig::default()
+        };
         let mut net = GaussianMlp::new(3, 2, &cfg, 1)?;
         let mut rng = ChaCha8Rng::seed_from_u64(42);
         // Random parameters (biases too) so that no gradient is structurally special, and
@@ -271,7 +292,11 @@ mod tests {
                 net.params[i] = p0;
                 let fd = (lp - lm) / (2.0 * h);
                 let rel = (fd - grad[i]).abs() / grad[i].abs().max(fd.abs()).max(1e-4);
-                assert!(rel <= 1e-6, "param {i} (block at {off}): autograd {} vs fd {fd}", grad[i]);
+                assert!(
+                    rel <= 1e-6,
+                    "param {i} (block at {off}): autograd {} vs fd {fd}",
+                    grad[i]
+                );
                 worst = worst.max(rel);
             }
         }
@@ -281,7 +306,10 @@ mod tests {
 
     #[test]
     fn early_stop_rule() {
-        let cfg = MlpConfig { patience: 2, ..MlpConfig::default() };
+        let cfg = MlpConfig {
+            patience: 2,
+            ..MlpConfig::default()
+        };
         let mut s = EarlyStop::new(&[1.0], &cfg);
         assert!(!s.update(&[0.995])); // 0.5% is not enough
         assert!(s.update(&[0.98])); // 2% over the baseline 1.0 (not over 0.995)
@@ -295,12 +323,12 @@ mod tests {
         assert_eq!(e.best, vec![0.5, 1.0]);
     }
 
-    /// y = (sin(x·w₁), cos(x·w₂)) + noise with σ = 0.05 where x₀ < 0 and 0.4 where x₀ > 0.
+    /// y = (sin(x·w₁), cos(x·w₂)) + noise with σ = 0.2 where x₀ < 0 and 0.6 where x₀ > 0.
     fn synthetic(n: usize, seed: u64) -> (Mat<f64>, Mat<f64>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let x = Mat::from_fn(n, 3, |_, _| normal(&mut rng));
         let y = Mat::from_fn(n, 2, |i, j| {
-            let s = if x[(i, 0)] < 0.0 { 0.05 } else { 0.4 };
+            let s = if x[(i, 0)] < 0.0 { 0.2 } else { 0.6 };
             let f = if j == 0 {
                 (x[(i, 0)] + 0.5 * x[(i, 1)]).sin()
             } else {
@@ -319,7 +347,10 @@ mod tests {
         let (tr, va) = split_train_val(2000, cfg.val_fraction, &mut rng);
         let mut net = GaussianMlp::new(3, 2, &cfg, 17)?;
         let rep = net.fit(x.as_ref(), y.as_ref(), &tr, &va, &mut rng)?;
-        eprintln!("fit: {} epochs, best {} ({} → {}), {:.2}s", rep.epochs, rep.best_epoch, rep.initial_val_mse, rep.best_val_mse, rep.seconds);
+        eprintln!(
+            "fit: {} epochs, best {} ({} → {}), {:.2}s",
+            rep.epochs, rep.best_epoch, rep.initial_val_mse, rep.best_val_mse, rep.seconds
+        );
         // Early stopping: stopped by patience, well before the cap, best weights restored.
         assert!(rep.epochs < cfg.max_epochs && rep.best_epoch >= 1);
         assert_eq!(rep.epochs, rep.best_epoch + cfg.patience);
@@ -338,14 +369,25 @@ mod tests {
                 base += (yt[(i, j)] - m).powi(2);
             }
         }
-        // Noise alone leaves (0.05² + 0.4²)/2 ≈ 0.081 of an MSE ≈ 0.5 baseline.
-        assert!(mse < 0.3 * base, "mse {} vs baseline {}", mse / 4000.0, base / 4000.0);
-        // Learned variance tracks the noise in the two regions.
-        for (lo, var) in [(true, 0.05f64.powi(2)), (false, 0.4f64.powi(2))] {
-            let sel: Vec<usize> = (0..2000).filter(|&i| (xt[(i, 0)] < 0.0) == lo).collect();
-            let v = sel.iter().map(|&i| (lv[(i, 0)].exp() + lv[(i, 1)].exp()) / 2.0).sum::<f64>() / sel.len() as f64;
-            eprintln!("region x0<0={lo}: predicted variance {v:.4}, true {var:.4}");
-            assert!(v > 0.4 * var && v < 2.5 * var, "predicted variance {v} vs true {var}");
+        // Noise alone leaves (0.2² + 0.6²)/2 = 0.2 of an MSE ≈ 0.7 baseline.
+        assert!(mse < 0.4 * base, "mse {} vs baseline {}", mse / 4000.0, base / 4000.0);
+        // Learned variance tracks the noise in the two regions (away from the jump at 0).
+        for (lo, var) in [(true, 0.2f64.powi(2)), (false, 0.6f64.powi(2))] {
+            let sel: Vec<usize> = (0..2000)
+                .filter(|&i| xt[(i, 0)].abs() > 0.5 && (xt[(i, 0)] < 0.0) == lo)
+                .collect();
+            let v = sel
+                .iter()
+                .map(|&i| (lv[(i, 0)].exp() + lv[(i, 1)].exp()) / 2.0)
+                .sum::<f64>()
+                / sel.len() as f64;
+            let r = sel
+                .iter()
+                .map(|&i| ((mu[(i, 0)] - yt[(i, 0)]).powi(2) + (mu[(i, 1)] - yt[(i, 1)]).powi(2)) / 2.0)
+                .sum::<f64>()
+                / sel.len() as f64;
+            eprintln!("region x0<0={lo}: predicted variance {v:.4}, true {var:.4}, residual {r:.4}");
+            assert!(v > 0.6 * var && v < 1.7 * var, "predicted variance {v} vs true {var}");
         }
 
         // Warm start: the second fit starts from the first fit's best score.
@@ -357,7 +399,12 @@ mod tests {
 
     #[test]
     fn same_seed_same_training() -> Result<(), ModelError> {
-        let cfg = MlpConfig { hidden: 32, layers: 2, max_epochs: 5, ..MlpConfig::default() };
+        let cfg = MlpConfig {
+            hidden: 32,
+            layers: 2,
+            max_epochs: 5,
+            ..MlpConfig::default()
+        };
         let (x, y) = synthetic(600, 8);
         let run = |seed: u64| -> Result<(MlpReport, Mat<f64>), ModelError> {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
