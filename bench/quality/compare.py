@@ -208,7 +208,8 @@ def fit_gpytorch(
 
 def fit_rust(
     train: dict[str, np.ndarray], test: dict[str, np.ndarray], seed: int, tool: Path
-) -> Prediction:
+) -> tuple[Prediction, Prediction]:
+    """Run ``hotgp-tool fit-predict``; returns (full model, its NN's own diagonal head)."""
     request = {
         "train": {k: train[k].tolist() for k in ("states", "actions", "next_states", "rewards")},
         "test": {k: test[k].tolist() for k in ("states", "actions")},
@@ -245,7 +246,11 @@ def fit_rust(
         "stderr_tail": proc.stderr[-2000:],
         "report": out.get("report", {}),
     }
-    return Prediction(mean, cov, float(out.get("fit_seconds", wall)), extra)
+    nn_mean = np.asarray(out["nn_mean"], dtype=np.float64)
+    nn_var = np.asarray(out["nn_var"], dtype=np.float64)
+    fit_seconds = float(out.get("fit_seconds", wall))
+    head = Prediction(nn_mean, np.stack([np.diag(v) for v in nn_var]), fit_seconds, {})
+    return Prediction(mean, cov, fit_seconds, extra), head
 
 
 # --- report ----------------------------------------------------------------------------
@@ -270,20 +275,21 @@ def pass_fail(res: dict[str, dict[str, Any]]) -> dict[str, bool]:
 def markdown(results: dict[str, Any]) -> str:
     lines = [
         (
-            "| task | model | NLL/pt | cov50 | cov90 | shift ‖m‖/‖e‖ | cos "
+            "| task | model | NLL/pt | RMSE | cov50 | cov90 | shift ‖m‖/‖e‖ | cos "
             "| median ratio (sig dims) | max\\|corr\\| pred / emp | fit s | fit ratio vs GPyTorch |"
         ),
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, res in results["tasks"].items():
         gp_time = res["models"]["gpytorch"]["fit_seconds"]
         for name, m in res["models"].items():
             sh, rc = m["shift"], m["reward_state_corr"]
-            ratio = m["fit_seconds"] / gp_time if name != "nn-head" else float("nan")
+            ratio = m["fit_seconds"] / gp_time if name in ("rust", "gpytorch") else float("nan")
             cells = [
                 task,
                 name,
                 f"{m['nll']:.3f}",
+                f"{m['rmse']:.3f}",
                 f"{m['cov50']:.3f}",
                 f"{m['cov90']:.3f}",
                 f"{sh['norm_ratio']:.2f}",
@@ -296,8 +302,9 @@ def markdown(results: dict[str, Any]) -> str:
             lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     lines.append(
-        "nn-head fit s = NN training time only; its shift is 0 by construction (diagonal). "
-        "GPyTorch fit s = NN + GP."
+        "nn-head: the GPyTorch model's NN mean with its own variance head (fit s = NN only); "
+        "rust-nn-head: the same for the Rust model's NN (fit s = whole Rust fit). "
+        "Their shift is 0 by construction (diagonal). Fit s of rust/gpytorch = NN + GP."
     )
     for task, res in results["tasks"].items():
         if "pass_fail" in res:
@@ -357,11 +364,14 @@ def main() -> None:
         train, test = split(data)
         y = targets(test)
         res: dict[str, Any] = {"models": {}}
+        preds: dict[str, Prediction] = {}
         if not args.skip_rust:
             try:
                 print(f"[{task}] fitting Rust model ...", flush=True)
                 res["load_average_1min_before_rust"] = os.getloadavg()[0]
-                res["models"]["rust"] = evaluate(y, fit_rust(train, test, args.seed, args.tool))
+                preds["rust"], preds["rust-nn-head"] = fit_rust(train, test, args.seed, args.tool)
+                res["models"]["rust"] = evaluate(y, preds["rust"])
+                res["models"]["rust-nn-head"] = evaluate(y, preds["rust-nn-head"])
             except (OSError, RuntimeError, json.JSONDecodeError, KeyError) as err:
                 res["rust_error"] = str(err).splitlines()[0] if str(err) else type(err).__name__
                 print(f"[{task}] Rust model failed: {err}", flush=True)
@@ -369,10 +379,18 @@ def main() -> None:
         load_before = os.getloadavg()[0]
         gp, head = fit_gpytorch(task, train, test, args.seed, gp_epochs, args.gp_lr)
         res["load_average_1min"] = {"before_gpytorch": load_before, "after": os.getloadavg()[0]}
+        preds["gpytorch"], preds["nn-head"] = gp, head
         res["models"]["gpytorch"] = evaluate(y, gp)
         res["models"]["nn-head"] = evaluate(y, head)
         if "rust" in res["models"]:
             res["pass_fail"] = pass_fail(res["models"])
+        args.out_dir.mkdir(parents=True, exist_ok=True)
+        arrays = {
+            f"{name}_{k}": v
+            for name, p in preds.items()
+            for k, v in (("mean", p.mean), ("cov", p.cov))
+        }
+        np.savez_compressed(args.out_dir / f"predictions_{task}.npz", y=y, **arrays)
         results["tasks"][task] = res
         print(
             f"[{task}] done: "

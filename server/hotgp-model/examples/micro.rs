@@ -9,13 +9,19 @@ fn main() {
     let (m, d, b) = (100, 23, 1000);
     let z = Mat::<f64>::from_fn(m, d, |i, j| ((i * 7 + j * 3) % 11) as f64 / 11.0);
     let x = Mat::<f64>::from_fn(b, d, |i, j| ((i * 5 + j * 13) % 17) as f64 / 17.0);
-    let k = Matern52 { scale: 1.0, lengthscale: vec![4.8; d] };
+    let k = Matern52 {
+        scale: 1.0,
+        lengthscale: vec![4.8; d],
+    };
     let reps = 50;
     let t0 = Instant::now();
     for _ in 0..reps {
         std::hint::black_box(k.matrix_only(z.as_ref(), x.as_ref()));
     }
-    println!("kernel {m}x{b}: {:.3} ms", t0.elapsed().as_secs_f64() * 1e3 / reps as f64);
+    println!(
+        "kernel {m}x{b}: {:.3} ms",
+        t0.elapsed().as_secs_f64() * 1e3 / reps as f64
+    );
     let kzz = k.matrix(z.as_ref(), z.as_ref(), true).k;
     let t0 = Instant::now();
     for _ in 0..reps {
@@ -29,5 +35,9 @@ fn main() {
         gemm(&mut out, false, kzz.as_ref(), kx.as_ref(), 1.0);
     }
     let s = t0.elapsed().as_secs_f64() / reps as f64;
-    println!("gemm {m}x{m}x{b}: {:.3} ms ({:.1} GFLOP/s)", s * 1e3, 2.0 * (m * m * b) as f64 / s / 1e9);
+    println!(
+        "gemm {m}x{m}x{b}: {:.3} ms ({:.1} GFLOP/s)",
+        s * 1e3,
+        2.0 * (m * m * b) as f64 / s / 1e9
+    );
 }

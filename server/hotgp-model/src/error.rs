@@ -19,7 +19,11 @@ pub enum ModelError {
     NotEnoughData { needed: usize, have: usize },
     /// Dimensions that do not match the model.
     #[error("dimension mismatch for {what}: expected {expected}, got {got}")]
-    Dimension { what: &'static str, expected: usize, got: usize },
+    Dimension {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
     /// A parameter outside its valid range (e.g. a percentile outside (0, 1]).
     #[error("invalid parameter {name}: {reason}")]
     InvalidParameter { name: &'static str, reason: String },

@@ -15,6 +15,10 @@
 //!
 //! All GP linear algebra is `f64` (faer for kernel matrices, Cholesky and GEMM).
 
+// Numerical kernels index several arrays with one loop variable; iterator chains
+// would hide the math.
+#![allow(clippy::needless_range_loop)]
+
 pub mod error;
 pub mod kernel;
 pub mod likelihood;

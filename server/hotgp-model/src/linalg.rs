@@ -17,11 +17,7 @@ pub struct Cholesky {
 /// Factor `A + jitter·I`, starting at `base_jitter` and multiplying it by 10 up to
 /// `max_jitter` until the factorization succeeds (GPyTorch's `psd_safe_cholesky` policy;
 /// the jitter used is reported so a fit report can show it).
-pub fn cholesky_jittered(
-    a: MatRef<'_, f64>,
-    base_jitter: f64,
-    max_jitter: f64,
-) -> Result<Cholesky, ModelError> {
+pub fn cholesky_jittered(a: MatRef<'_, f64>, base_jitter: f64, max_jitter: f64) -> Result<Cholesky, ModelError> {
     let n = a.nrows();
     let mut jitter = base_jitter;
     let mut last_index = 0;
@@ -39,7 +35,10 @@ pub fn cholesky_jittered(
             Err(index) => last_index = index,
         }
         if jitter >= max_jitter {
-            return Err(ModelError::NotPositiveDefinite { index: last_index, jitter_tried: jitter });
+            return Err(ModelError::NotPositiveDefinite {
+                index: last_index,
+                jitter_tried: jitter,
+            });
         }
         jitter = if jitter <= 0.0 { 1e-10 } else { jitter * 10.0 };
     }
@@ -53,8 +52,14 @@ fn cholesky_seq(m: &mut Mat<f64>) -> Result<(), usize> {
     use faer::linalg::cholesky::llt::factor as llt;
     let n = m.nrows();
     let mut mem = MemBuffer::new(llt::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default()));
-    llt::cholesky_in_place(m.as_mut(), Default::default(), Par::Seq, MemStack::new(&mut mem), Default::default())
-        .map_err(|llt::LltError::NonPositivePivot { index }| index)?;
+    llt::cholesky_in_place(
+        m.as_mut(),
+        Default::default(),
+        Par::Seq,
+        MemStack::new(&mut mem),
+        Default::default(),
+    )
+    .map_err(|llt::LltError::NonPositivePivot { index }| index)?;
     for j in 0..n {
         for i in 0..j {
             m[(i, j)] = 0.0;
@@ -141,7 +146,10 @@ mod tests {
         let w = Mat::<f64>::from_fn(n, n, |i, j| if i >= j { rng.random::<f64>() - 0.5 } else { 0.0 });
         let f = |a: &Mat<f64>| -> f64 {
             let l = cholesky_jittered(a.as_ref(), 0.0, 0.0).unwrap().l;
-            (0..n).flat_map(|i| (0..n).map(move |j| (i, j))).map(|(i, j)| w[(i, j)] * l[(i, j)]).sum()
+            (0..n)
+                .flat_map(|i| (0..n).map(move |j| (i, j)))
+                .map(|(i, j)| w[(i, j)] * l[(i, j)])
+                .sum()
         };
         let l = cholesky_jittered(a.as_ref(), 0.0, 0.0).unwrap().l;
         let g = cholesky_backward(l.as_ref(), w.as_ref());

@@ -20,7 +20,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::lmc::{GpConfig, GpFitReport, GpPredictor, ResidualGp};
-use crate::mean::{split_train_val, EnsembleConfig, EnsembleReport, GaussianEnsemble, GaussianMlp, MlpConfig, MlpReport};
+use crate::mean::{
+    split_train_val, EnsembleConfig, EnsembleReport, GaussianEnsemble, GaussianMlp, MlpConfig, MlpReport,
+};
 use crate::normalize::{check_finite, inputs, Normalizer, Transitions};
 use crate::sampling::{draw, hucrl_random_search, Rule};
 use crate::{ModelError, Prediction};
@@ -188,17 +190,33 @@ impl HotGpModel {
     /// A new, unfitted model.
     pub fn new(dims: Dims, config: ModelConfig) -> Result<Self, ModelError> {
         if dims.state == 0 {
-            return Err(ModelError::InvalidParameter { name: "state_dim", reason: "must be positive".into() });
+            return Err(ModelError::InvalidParameter {
+                name: "state_dim",
+                reason: "must be positive".into(),
+            });
         }
         let nn = GaussianMlp::new(dims.input(), dims.output(), &config.mlp, config.seed)?;
         let ensemble = match config.kind {
-            ModelKind::Ensemble => {
-                Some(GaussianEnsemble::new(dims.input(), dims.output(), &config.ensemble, config.seed)?)
-            }
+            ModelKind::Ensemble => Some(GaussianEnsemble::new(
+                dims.input(),
+                dims.output(),
+                &config.ensemble,
+                config.seed,
+            )?),
             ModelKind::Gp => None,
         };
         let gp = ResidualGp::new(config.gp.clone());
-        Ok(Self { dims, config, version: 0, norm: None, nn, ensemble, gp, predictor: None, last_report: None })
+        Ok(Self {
+            dims,
+            config,
+            version: 0,
+            norm: None,
+            nn,
+            ensemble,
+            gp,
+            predictor: None,
+            last_report: None,
+        })
     }
 
     /// Dimensions.
@@ -229,7 +247,10 @@ impl HotGpModel {
         let n = data.len();
         const MIN_FIT: usize = 10;
         if n < MIN_FIT {
-            return Err(ModelError::NotEnoughData { needed: MIN_FIT, have: n });
+            return Err(ModelError::NotEnoughData {
+                needed: MIN_FIT,
+                have: n,
+            });
         }
         // A fresh stream per fit, reproducible from (seed, version).
         let mut rng = ChaCha8Rng::seed_from_u64(self.config.seed ^ (self.version.wrapping_mul(0x9E37_79B9_7F4A_7C15)));
@@ -244,7 +265,11 @@ impl HotGpModel {
         if let Some(ens) = self.ensemble.as_mut() {
             let rep = ens.fit(x.as_ref(), y.as_ref(), &train, &val, &mut rng)?;
             let seconds_mean = t_mean.elapsed().as_secs_f64();
-            self.norm = Some(Normalizers { input, target, residual: Normalizer::identity(self.dims.output()) });
+            self.norm = Some(Normalizers {
+                input,
+                target,
+                residual: Normalizer::identity(self.dims.output()),
+            });
             self.version += 1;
             let report = FitReport {
                 version: self.version,
@@ -278,7 +303,11 @@ impl HotGpModel {
         let gp_report = self.gp.fit(xs.as_ref(), en.as_ref(), &mut rng)?;
         self.predictor = Some(std::sync::Arc::new(self.gp.predictor()?));
         let seconds_gp = t_gp.elapsed().as_secs_f64();
-        self.norm = Some(Normalizers { input, target, residual });
+        self.norm = Some(Normalizers {
+            input,
+            target,
+            residual,
+        });
         self.version += 1;
         let report = FitReport {
             version: self.version,
@@ -297,19 +326,35 @@ impl HotGpModel {
 
     fn check_dims(&self, state: usize, action: usize) -> Result<(), ModelError> {
         if state != self.dims.state {
-            return Err(ModelError::Dimension { what: "state columns", expected: self.dims.state, got: state });
+            return Err(ModelError::Dimension {
+                what: "state columns",
+                expected: self.dims.state,
+                got: state,
+            });
         }
         if action != self.dims.action {
-            return Err(ModelError::Dimension { what: "action columns", expected: self.dims.action, got: action });
+            return Err(ModelError::Dimension {
+                what: "action columns",
+                expected: self.dims.action,
+                got: action,
+            });
         }
         Ok(())
     }
 
-    fn normalized_inputs(&self, states: MatRef<'_, f64>, actions: MatRef<'_, f64>) -> Result<(Mat<f64>, &Normalizers), ModelError> {
+    fn normalized_inputs(
+        &self,
+        states: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+    ) -> Result<(Mat<f64>, &Normalizers), ModelError> {
         let norm = self.norm.as_ref().ok_or(ModelError::NotFitted)?;
         self.check_dims(states.ncols(), actions.ncols())?;
         if states.nrows() != actions.nrows() {
-            return Err(ModelError::Dimension { what: "actions rows", expected: states.nrows(), got: actions.nrows() });
+            return Err(ModelError::Dimension {
+                what: "actions rows",
+                expected: states.nrows(),
+                got: actions.nrows(),
+            });
         }
         check_finite(states, "states")?;
         check_finite(actions, "actions")?;
@@ -318,7 +363,12 @@ impl HotGpModel {
 
     /// Predictive mean and full covariance of `y = [s' − s, r]` in raw units (GP kind;
     /// for the ensemble, the prediction of a random elite per row drawn from `seed`).
-    pub fn predict(&self, states: MatRef<'_, f64>, actions: MatRef<'_, f64>, seed: u64) -> Result<Prediction, ModelError> {
+    pub fn predict(
+        &self,
+        states: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+        seed: u64,
+    ) -> Result<Prediction, ModelError> {
         let (x, norm) = self.normalized_inputs(states, actions)?;
         let t = self.dims.output();
         if let Some(ens) = &self.ensemble {
@@ -338,11 +388,17 @@ impl HotGpModel {
     }
 
     /// The NN mean's own prediction in raw units: mean and variance head (diagonal).
-    pub fn predict_nn(&self, states: MatRef<'_, f64>, actions: MatRef<'_, f64>) -> Result<(Mat<f64>, Mat<f64>), ModelError> {
+    pub fn predict_nn(
+        &self,
+        states: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+    ) -> Result<(Mat<f64>, Mat<f64>), ModelError> {
         let (x, norm) = self.normalized_inputs(states, actions)?;
         let (m, lv) = self.nn.predict(x.as_ref())?;
         let t = self.dims.output();
-        let mean = Mat::from_fn(x.nrows(), t, |i, j| norm.target.mean[j] + norm.target.std[j] * m[(i, j)]);
+        let mean = Mat::from_fn(x.nrows(), t, |i, j| {
+            norm.target.mean[j] + norm.target.std[j] * m[(i, j)]
+        });
         let var = Mat::from_fn(x.nrows(), t, |i, j| norm.target.std[j].powi(2) * lv[(i, j)].exp());
         Ok((mean, var))
     }
@@ -361,7 +417,11 @@ impl HotGpModel {
         let pred = self.predict(states, actions, seed.wrapping_add(1))?;
         let y = match rule {
             RolloutRule::Draw(r) => draw(r, &pred, eta, &mut rng)?,
-            RolloutRule::HucrlSearch { beta, num_samples, clip } => {
+            RolloutRule::HucrlSearch {
+                beta,
+                num_samples,
+                clip,
+            } => {
                 let d = self.dims.state;
                 let reward_at = |deltas: &[f64]| -> Result<Vec<f64>, ModelError> {
                     let s2 = Mat::<f64>::from_fn(states.nrows(), d, |i, j| states[(i, j)] + deltas[i * d + j]);
@@ -374,7 +434,11 @@ impl HotGpModel {
         let (n, t, d) = (states.nrows(), self.dims.output(), self.dims.state);
         let next_states = Mat::from_fn(n, d, |i, j| states[(i, j)] + y[i * t + j]);
         let rewards = (0..n).map(|i| y[i * t + d]).collect();
-        Ok(Rollout { next_states, rewards, prediction: return_prediction.then_some(pred) })
+        Ok(Rollout {
+            next_states,
+            rewards,
+            prediction: return_prediction.then_some(pred),
+        })
     }
 }
 

@@ -22,7 +22,9 @@ impl Normalizer {
     /// Fit to the rows of `x` (at least one row).
     pub fn fit(x: MatRef<'_, f64>) -> Self {
         let (n, d) = (x.nrows(), x.ncols());
-        let mean: Vec<f64> = (0..d).map(|j| (0..n).map(|i| x[(i, j)]).sum::<f64>() / n.max(1) as f64).collect();
+        let mean: Vec<f64> = (0..d)
+            .map(|j| (0..n).map(|i| x[(i, j)]).sum::<f64>() / n.max(1) as f64)
+            .collect();
         let std = (0..d)
             .map(|j| {
                 let ss: f64 = (0..n).map(|i| (x[(i, j)] - mean[j]).powi(2)).sum();
@@ -45,7 +47,10 @@ impl Normalizer {
 
     /// Identity normalizer of dimension `d`.
     pub fn identity(d: usize) -> Self {
-        Self { mean: vec![0.0; d], std: vec![1.0; d] }
+        Self {
+            mean: vec![0.0; d],
+            std: vec![1.0; d],
+        }
     }
 
     /// `(x − mean) / std`.

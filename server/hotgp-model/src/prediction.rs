@@ -21,7 +21,12 @@ pub struct Prediction {
 impl Prediction {
     /// An all-zero prediction with room for `n` points of `t` outputs.
     pub fn zeros(n: usize, t: usize) -> Self {
-        Self { n, t, mean: vec![0.0; n * t], cov: vec![0.0; n * t * t] }
+        Self {
+            n,
+            t,
+            mean: vec![0.0; n * t],
+            cov: vec![0.0; n * t * t],
+        }
     }
 
     /// Mean of point `i` (length `t`).

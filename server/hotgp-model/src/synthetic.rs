@@ -30,7 +30,12 @@ pub struct LinearRewardTask {
 impl LinearRewardTask {
     /// d = 3, m = 1, `w = [1, −0.5, 0]`, σ_s = 0.1, σ_r = 0.05.
     pub fn small() -> Self {
-        Self { w: vec![1.0, -0.5, 0.0], action_dim: 1, state_noise: 0.1, reward_noise: 0.05 }
+        Self {
+            w: vec![1.0, -0.5, 0.0],
+            action_dim: 1,
+            state_noise: 0.1,
+            reward_noise: 0.05,
+        }
     }
 
     /// State dimension d.
@@ -56,11 +61,17 @@ impl LinearRewardTask {
         for i in 0..n {
             for j in 0..d {
                 let e: f64 = rng.sample(StandardNormal);
-                next[(i, j)] = states[(i, j)] + 0.3 * (states[(i, j)] + actions[(i, j % m)]).sin() + self.state_noise * e;
+                next[(i, j)] =
+                    states[(i, j)] + 0.3 * (states[(i, j)] + actions[(i, j % m)]).sin() + self.state_noise * e;
             }
             let e: f64 = rng.sample(StandardNormal);
             rewards[i] = (0..d).map(|j| self.w[j] * next[(i, j)]).sum::<f64>() + self.reward_noise * e;
         }
-        Transitions { states, actions, next_states: next, rewards }
+        Transitions {
+            states,
+            actions,
+            next_states: next,
+            rewards,
+        }
     }
 }

@@ -74,12 +74,7 @@ impl Latent {
     }
 
     /// The whitened cross-covariance $W = L^{-1}K_{ZX}$ (`M × B`) and the jitter used.
-    pub fn whiten(
-        &self,
-        x: MatRef<'_, f64>,
-        jitter: f64,
-        max_jitter: f64,
-    ) -> Result<(Mat<f64>, f64), ModelError> {
+    pub fn whiten(&self, x: MatRef<'_, f64>, jitter: f64, max_jitter: f64) -> Result<(Mat<f64>, f64), ModelError> {
         let kzz = self.kernel.matrix(self.z.as_ref(), self.z.as_ref(), true).k;
         let chol = cholesky_jittered(kzz.as_ref(), jitter, max_jitter)?;
         let mut w = self.kernel.matrix_only(self.z.as_ref(), x);
@@ -115,7 +110,17 @@ impl Latent {
             var[j] = self.kernel.scale + var_jitter - ww + pp;
         }
         let kl = kl_whitened(&self.m, self.c.as_ref());
-        Ok(LatentForward { mean, var, kl, jitter: chol.jitter, kzz, kzx, l: chol.l, w, p })
+        Ok(LatentForward {
+            mean,
+            var,
+            kl,
+            jitter: chol.jitter,
+            kzz,
+            kzx,
+            l: chol.l,
+            w,
+            p,
+        })
     }
 
     /// Backward pass: `mean_bar`, `var_bar` are the gradients of the objective w.r.t. the
@@ -163,7 +168,9 @@ impl Latent {
         gemm(&mut l_bar, false, kzx_bar.as_ref(), fw.w.transpose(), -1.0);
         let kzz_bar = cholesky_backward(fw.l.as_ref(), l_bar.as_ref());
         let gx = self.kernel.backward(self.z.as_ref(), x, &fw.kzx, kzx_bar.as_ref());
-        let gz = self.kernel.backward(self.z.as_ref(), self.z.as_ref(), &fw.kzz, kzz_bar.as_ref());
+        let gz = self
+            .kernel
+            .backward(self.z.as_ref(), self.z.as_ref(), &fw.kzz, kzz_bar.as_ref());
         let mut z_bar = gx.a;
         for j in 0..z_bar.ncols() {
             for i in 0..mm {
@@ -173,7 +180,13 @@ impl Latent {
         // k(x, x) = scale contributes Σ v̄ to the scale.
         let scale = gx.scale + gz.scale + var_bar.iter().sum::<f64>();
         let lengthscale = gx.lengthscale.iter().zip(&gz.lengthscale).map(|(a, b)| a + b).collect();
-        LatentGrad { scale, lengthscale, z: z_bar, m: m_bar, c: c_bar }
+        LatentGrad {
+            scale,
+            lengthscale,
+            z: z_bar,
+            m: m_bar,
+            c: c_bar,
+        }
     }
 }
 

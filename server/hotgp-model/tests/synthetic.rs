@@ -37,7 +37,10 @@ fn evaluate(model: &HotGpModel, test: &Transitions) -> Quality {
             *cj += c[j * t + d] / (c[j * t + j] * c[d * t + d]).sqrt() / p.n as f64;
         }
     }
-    Quality { coverage90: inside as f64 / (p.n * t) as f64, corr }
+    Quality {
+        coverage90: inside as f64 / (p.n * t) as f64,
+        corr,
+    }
 }
 
 #[test]
@@ -45,26 +48,48 @@ fn fitted_model_is_calibrated_and_couples_reward_to_state_as_the_task_does() {
     let task = LinearRewardTask::small();
     let train = task.sample(2500, 1);
     let test = task.sample(800, 2);
-    let dims = Dims { state: task.state_dim(), action: task.action_dim };
+    let dims = Dims {
+        state: task.state_dim(),
+        action: task.action_dim,
+    };
     let mut model = HotGpModel::new(dims, config(Mixer::Learned)).unwrap();
     let report = model.fit(&train).unwrap();
     assert_eq!(report.version, 1);
     let q = evaluate(&model, &test);
     assert!((0.85..=0.95).contains(&q.coverage90), "90% coverage {}", q.coverage90);
     for (j, c) in q.corr.iter().enumerate() {
-        assert!((c - task.true_corr(j)).abs() < 0.15, "corr[{j}] {c} vs true {}", task.true_corr(j));
+        assert!(
+            (c - task.true_corr(j)).abs() < 0.15,
+            "corr[{j}] {c} vs true {}",
+            task.true_corr(j)
+        );
     }
 
     // The optimistic rule moves the state along the coupling: with q_lo = 0.5 the reward
     // is above its mean, so Δs_0 goes up and Δs_1 down relative to the mean rule.
     let (s, a) = (test.states.as_ref(), test.actions.as_ref());
-    let hot = RolloutRule::Draw(Rule::HotGp { q_lo: 0.5, q_hi: 1.0, sample_state: false, reward_scale: RewardScale::StdDev });
+    let hot = RolloutRule::Draw(Rule::HotGp {
+        q_lo: 0.5,
+        q_hi: 1.0,
+        sample_state: false,
+        reward_scale: RewardScale::StdDev,
+    });
     let r_hot = model.rollout(s, a, &hot, None, 3, false).unwrap();
-    let r_mean = model.rollout(s, a, &RolloutRule::Draw(Rule::Mean), None, 3, false).unwrap();
+    let r_mean = model
+        .rollout(s, a, &RolloutRule::Draw(Rule::Mean), None, 3, false)
+        .unwrap();
     let n = test.len() as f64;
-    let shift = |j: usize| (0..test.len()).map(|i| r_hot.next_states[(i, j)] - r_mean.next_states[(i, j)]).sum::<f64>() / n;
+    let shift = |j: usize| {
+        (0..test.len())
+            .map(|i| r_hot.next_states[(i, j)] - r_mean.next_states[(i, j)])
+            .sum::<f64>()
+            / n
+    };
     assert!(shift(0) > 0.0 && shift(1) < 0.0, "shifts {} {}", shift(0), shift(1));
-    let rew_gain = (0..test.len()).map(|i| r_hot.rewards[i] - r_mean.rewards[i]).sum::<f64>() / n;
+    let rew_gain = (0..test.len())
+        .map(|i| r_hot.rewards[i] - r_mean.rewards[i])
+        .sum::<f64>()
+        / n;
     assert!(rew_gain > 0.0);
 
     // The ablation (identity mixer, diagonal noise) has no reward–state coupling at all.
@@ -72,7 +97,11 @@ fn fitted_model_is_calibrated_and_couples_reward_to_state_as_the_task_does() {
     ablation.fit(&train).unwrap();
     let qa = evaluate(&ablation, &test);
     assert!(qa.corr.iter().all(|c| c.abs() < 1e-12), "ablation corr {:?}", qa.corr);
-    assert!((0.85..=0.95).contains(&qa.coverage90), "ablation 90% coverage {}", qa.coverage90);
+    assert!(
+        (0.85..=0.95).contains(&qa.coverage90),
+        "ablation 90% coverage {}",
+        qa.coverage90
+    );
 
     // Snapshot round trip serves identical predictions, and a warm refit advances the version.
     let bytes = model.to_bytes().unwrap();

@@ -74,27 +74,65 @@ fn random_params(l: Layout, rng: &mut ChaCha8Rng) -> GpParams {
     let mut p = GpParams::zeros(l, 1e-4);
     for q in 0..l.q {
         let lat = Latent {
-            kernel: Matern52 { scale: 1.0, lengthscale: vec![(l.d as f64).sqrt(); l.d] },
+            kernel: Matern52 {
+                scale: 1.0,
+                lengthscale: vec![(l.d as f64).sqrt(); l.d],
+            },
             z: Mat::from_fn(l.m, l.d, |_, _| rng.random::<f64>() * 2.0 - 1.0),
             m: (0..l.m).map(|_| rng.random::<f64>() - 0.5).collect(),
-            c: Mat::from_fn(l.m, l.m, |i, j| if i == j { 0.5 } else if i > j { 0.01 } else { 0.0 }),
+            c: Mat::from_fn(l.m, l.m, |i, j| {
+                if i == j {
+                    0.5
+                } else if i > j {
+                    0.01
+                } else {
+                    0.0
+                }
+            }),
         };
         p.set_latent(q, &lat);
     }
     p.set_mix(&Mat::from_fn(l.q, l.t, |_, _| rng.random::<f64>() - 0.5));
-    p.set_noise(&Noise { task: vec![0.1; l.t], global: 0.01, factor: Mat::zeros(l.t, l.r) });
+    p.set_noise(&Noise {
+        task: vec![0.1; l.t],
+        global: 0.01,
+        factor: Mat::zeros(l.t, l.r),
+    });
     p
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let parts: Vec<&str> = args.parts.split(',').map(str::trim).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let l = Layout { d: args.d, t: args.t, q: args.t, m: args.m, r: 0 };
+    let l = Layout {
+        d: args.d,
+        t: args.t,
+        q: args.t,
+        m: args.m,
+        r: 0,
+    };
     let params = random_params(l, &mut rng);
-    let jit = Jitter { kzz: 1e-6, max: 1e-2, latent: 0.0, output: 0.0 };
-    let mut res = Results { d: args.d, t: args.t, m: args.m, batch: args.batch, threads: rayon::current_num_threads(), ..Default::default() };
+    let jit = Jitter {
+        kzz: 1e-6,
+        max: 1e-2,
+        latent: 0.0,
+        output: 0.0,
+    };
+    let mut res = Results {
+        d: args.d,
+        t: args.t,
+        m: args.m,
+        batch: args.batch,
+        threads: rayon::current_num_threads(),
+        ..Default::default()
+    };
     let x = Mat::<f64>::from_fn(args.batch, args.d, |_, _| rng.random::<f64>() * 2.0 - 1.0);
-    let rule = Rule::HotGp { q_lo: 0.5, q_hi: 1.0, sample_state: false, reward_scale: RewardScale::StdDev };
+    let rule = Rule::HotGp {
+        q_lo: 0.5,
+        q_hi: 1.0,
+        sample_state: false,
+        reward_scale: RewardScale::StdDev,
+    };
     if parts.contains(&"pred") {
         let predictor = GpPredictor::new(&params, jit)?;
         let mut times = Vec::new();
@@ -170,8 +208,17 @@ fn synthetic(n: usize, ds: usize, da: usize, rng: &mut ChaCha8Rng) -> Transition
     let states = Mat::<f64>::from_fn(n, ds, |_, _| rng.random::<f64>() * 2.0 - 1.0);
     let actions = Mat::<f64>::from_fn(n, da, |_, _| rng.random::<f64>() * 2.0 - 1.0);
     let next_states = Mat::<f64>::from_fn(n, ds, |i, j| {
-        states[(i, j)] + 0.1 * (states[(i, (j + 1) % ds)] + actions[(i, j % da)]).sin() + 0.01 * (rng.random::<f64>() - 0.5)
+        states[(i, j)]
+            + 0.1 * (states[(i, (j + 1) % ds)] + actions[(i, j % da)]).sin()
+            + 0.01 * (rng.random::<f64>() - 0.5)
     });
-    let rewards = (0..n).map(|i| next_states[(i, 0)] - 0.1 * actions[(i, 0)].powi(2)).collect();
-    Transitions { states, actions, next_states, rewards }
+    let rewards = (0..n)
+        .map(|i| next_states[(i, 0)] - 0.1 * actions[(i, 0)].powi(2))
+        .collect();
+    Transitions {
+        states,
+        actions,
+        next_states,
+        rewards,
+    }
 }

@@ -19,9 +19,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let task = LinearRewardTask::small();
     let train = task.sample(args.n, args.seed);
     let test = task.sample(500, args.seed + 1);
-    let dims = Dims { state: task.state_dim(), action: task.action_dim };
-    println!("HOT-GP model demo: d = {}, m = {}, reward = w·s' + noise with w = {:?}", dims.state, dims.action, task.w);
-    let config = ModelConfig { seed: args.seed, ..ModelConfig::default() };
+    let dims = Dims {
+        state: task.state_dim(),
+        action: task.action_dim,
+    };
+    println!(
+        "HOT-GP model demo: d = {}, m = {}, reward = w·s' + noise with w = {:?}",
+        dims.state, dims.action, task.w
+    );
+    let config = ModelConfig {
+        seed: args.seed,
+        ..ModelConfig::default()
+    };
     let mut model = HotGpModel::new(dims, config)?;
     let rep = model.fit(&train)?;
     let nn_epochs = match &rep.mean {
@@ -55,11 +64,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             *cj += c[j * t + d] / (c[j * t + j] * c[d * t + d]).sqrt() / p.n as f64;
         }
     }
-    println!("held-out 90% intervals cover {:.1}% of targets", 100.0 * inside as f64 / (p.n * t) as f64);
+    println!(
+        "held-out 90% intervals cover {:.1}% of targets",
+        100.0 * inside as f64 / (p.n * t) as f64
+    );
     for (j, c) in corr.iter().enumerate() {
         println!("  corr(Δs_{j}, r): predicted {c:+.3}, true {:+.3}", task.true_corr(j));
     }
-    let hot = |q_lo: f64, sample_state: bool| Rule::HotGp { q_lo, q_hi: 1.0, sample_state, reward_scale: RewardScale::StdDev };
+    let hot = |q_lo: f64, sample_state: bool| Rule::HotGp {
+        q_lo,
+        q_hi: 1.0,
+        sample_state,
+        reward_scale: RewardScale::StdDev,
+    };
     let rules: Vec<(&str, RolloutRule)> = vec![
         ("mean", RolloutRule::Draw(Rule::Mean)),
         ("sample", RolloutRule::Draw(Rule::Sample)),
@@ -68,17 +85,36 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ("hot_gp q_lo=0.5 +state sample", RolloutRule::Draw(hot(0.5, true))),
         (
             "optimistic_independent q_lo=0.5",
-            RolloutRule::Draw(Rule::OptimisticIndependent { q_lo: 0.5, q_hi: 1.0, reward_scale: RewardScale::StdDev }),
+            RolloutRule::Draw(Rule::OptimisticIndependent {
+                q_lo: 0.5,
+                q_hi: 1.0,
+                reward_scale: RewardScale::StdDev,
+            }),
         ),
-        ("hucrl search", RolloutRule::HucrlSearch { beta: 1.0, num_samples: 5, clip: f64::INFINITY }),
+        (
+            "hucrl search",
+            RolloutRule::HucrlSearch {
+                beta: 1.0,
+                num_samples: 5,
+                clip: f64::INFINITY,
+            },
+        ),
     ];
     let base = model.rollout(s, a, &rules[0].1, None, 1, false)?;
-    println!("{:<34} {:>12} {:>14} {:>14}", "rule", "mean reward", "mean Δs_0 shift", "mean Δs_1 shift");
+    println!(
+        "{:<34} {:>12} {:>14} {:>14}",
+        "rule", "mean reward", "mean Δs_0 shift", "mean Δs_1 shift"
+    );
     for (name, rule) in &rules {
         let r = model.rollout(s, a, rule, None, 1, false)?;
         let n = test.len() as f64;
         let rew = r.rewards.iter().sum::<f64>() / n;
-        let shift = |j: usize| (0..test.len()).map(|i| r.next_states[(i, j)] - base.next_states[(i, j)]).sum::<f64>() / n;
+        let shift = |j: usize| {
+            (0..test.len())
+                .map(|i| r.next_states[(i, j)] - base.next_states[(i, j)])
+                .sum::<f64>()
+                / n
+        };
         println!("{name:<34} {rew:>12.4} {:>14.4} {:>14.4}", shift(0), shift(1));
     }
     println!("(optimistic rules raise the reward; HOT-GP moves the state with it, w_0 > 0 up and w_1 < 0 down)");

@@ -68,7 +68,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         next_states: to_mat(&input.train.next_states, "train.next_states")?,
         rewards: input.train.rewards,
     };
-    let dims = Dims { state: data.states.ncols(), action: data.actions.ncols() };
+    let dims = Dims {
+        state: data.states.ncols(),
+        action: data.actions.ncols(),
+    };
     let mut model = HotGpModel::new(dims, config)?;
     let started = std::time::Instant::now();
     let report = model.fit(&data)?;
@@ -93,6 +96,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (mean, cov) = blocks(&p);
     write_json(
         &args.output,
-        &Output { mean, cov, nn_mean: from_mat(nn_mean.as_ref()), nn_var: from_mat(nn_var.as_ref()), fit_seconds, report },
+        &Output {
+            mean,
+            cov,
+            nn_mean: from_mat(nn_mean.as_ref()),
+            nn_var: from_mat(nn_var.as_ref()),
+            fit_seconds,
+            report,
+        },
     )
 }

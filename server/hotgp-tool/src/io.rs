@@ -15,7 +15,9 @@ pub fn to_mat(rows: &[Vec<f64>], what: &str) -> anyhow::Result<Mat<f64>> {
 
 /// A matrix as rows.
 pub fn from_mat(m: MatRef<'_, f64>) -> Vec<Vec<f64>> {
-    (0..m.nrows()).map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect()).collect()
+    (0..m.nrows())
+        .map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect())
+        .collect()
 }
 
 /// Read and parse a JSON file.
@@ -34,6 +36,8 @@ pub fn write_json<T: serde::Serialize>(path: &std::path::Path, value: &T) -> any
 pub fn blocks(p: &hotgp_model::Prediction) -> (Vec<Vec<f64>>, Vec<Vec<Vec<f64>>>) {
     let t = p.t;
     let mean = (0..p.n).map(|i| p.mean_of(i).to_vec()).collect();
-    let cov = (0..p.n).map(|i| p.cov_of(i).chunks(t).map(|r| r.to_vec()).collect()).collect();
+    let cov = (0..p.n)
+        .map(|i| p.cov_of(i).chunks(t).map(|r| r.to_vec()).collect())
+        .collect();
     (mean, cov)
 }

@@ -71,16 +71,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(rows) => to_mat(rows, "noise_factor")?,
         None => Mat::zeros(t, 0),
     };
-    let layout = Layout { d, t, q, m, r: factor.ncols() };
+    let layout = Layout {
+        d,
+        t,
+        q,
+        m,
+        r: factor.ncols(),
+    };
     // A zero floor: GPyTorch's constrained noise values are passed through as they are.
     let mut params = GpParams::zeros(layout, 0.0);
     for (i, l) in inp.latents.iter().enumerate() {
         ensure!(l.lengthscale.len() == d && l.var_mean.len() == m, "latent {i}: sizes");
         let z = to_mat(&l.inducing, "inducing")?;
         let c = to_mat(&l.var_chol, "var_chol")?;
-        ensure!(z.nrows() == m && z.ncols() == d && c.nrows() == m && c.ncols() == m, "latent {i}: shapes");
+        ensure!(
+            z.nrows() == m && z.ncols() == d && c.nrows() == m && c.ncols() == m,
+            "latent {i}: shapes"
+        );
         let lat = Latent {
-            kernel: Matern52 { scale: l.outputscale, lengthscale: l.lengthscale.clone() },
+            kernel: Matern52 {
+                scale: l.outputscale,
+                lengthscale: l.lengthscale.clone(),
+            },
             z,
             m: l.var_mean.clone(),
             c,
@@ -90,15 +102,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let a = to_mat(&inp.lmc, "lmc")?;
     ensure!(a.nrows() == q && a.ncols() == t, "lmc must be Q × T");
     params.set_mix(&a);
-    params.set_noise(&Noise { task: inp.task_noise.clone(), global: inp.global_noise, factor });
-    let jitter = Jitter { kzz: inp.kzz_jitter, max: inp.kzz_jitter, latent: inp.latent_var_jitter, output: inp.output_jitter };
+    params.set_noise(&Noise {
+        task: inp.task_noise.clone(),
+        global: inp.global_noise,
+        factor,
+    });
+    let jitter = Jitter {
+        kzz: inp.kzz_jitter,
+        max: inp.kzz_jitter,
+        latent: inp.latent_var_jitter,
+        output: inp.output_jitter,
+    };
     let predictor = GpPredictor::new(&params, jitter)?;
     let p = predictor.predict(x.as_ref());
     let (mean, cov) = blocks(&p);
     let noise = params.noise().covariance();
     let cov_f = cov
         .iter()
-        .map(|c| (0..t).map(|i| (0..t).map(|j| c[i][j] - noise[(i, j)]).collect()).collect())
+        .map(|c| {
+            (0..t)
+                .map(|i| (0..t).map(|j| c[i][j] - noise[(i, j)]).collect())
+                .collect()
+        })
         .collect();
     let elbo_value = match &inp.y {
         Some(rows) => {
@@ -110,5 +135,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         None => None,
     };
-    write_json(&args.output, &Output { mean, cov_f, cov, elbo: elbo_value })
+    write_json(
+        &args.output,
+        &Output {
+            mean,
+            cov_f,
+            cov,
+            elbo: elbo_value,
+        },
+    )
 }

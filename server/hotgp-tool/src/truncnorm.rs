@@ -53,18 +53,12 @@ fn finite(x: f64) -> Option<f64> {
 
 /// Runs the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(&args.input)
-        .with_context(|| format!("reading {}", args.input.display()))?;
-    let input: Input =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", args.input.display()))?;
+    let text = std::fs::read_to_string(&args.input).with_context(|| format!("reading {}", args.input.display()))?;
+    let input: Input = serde_json::from_str(&text).with_context(|| format!("parsing {}", args.input.display()))?;
     let tn = TruncStdNormal::from_percentiles(input.q_lo, input.q_hi)?;
     let mut rng = ChaCha8Rng::seed_from_u64(input.seed);
     let samples = (0..input.n).map(|_| tn.sample(&mut rng)).collect();
-    let ppf = input
-        .probs
-        .iter()
-        .map(|&p| tn.ppf(p))
-        .collect::<Result<Vec<_>, _>>()?;
+    let ppf = input.probs.iter().map(|&p| tn.ppf(p)).collect::<Result<Vec<_>, _>>()?;
     let out = Output {
         samples,
         ppf: ppf.into_iter().map(finite).collect(),
@@ -74,7 +68,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         hi: finite(tn.hi()),
     };
     let json = serde_json::to_string(&out)?;
-    std::fs::write(&args.output, json)
-        .with_context(|| format!("writing {}", args.output.display()))?;
+    std::fs::write(&args.output, json).with_context(|| format!("writing {}", args.output.display()))?;
     Ok(())
 }

@@ -60,8 +60,12 @@ impl Matern52 {
         let inv: Vec<f64> = self.lengthscale.iter().map(|l| 1.0 / l).collect();
         let as_ = Mat::<f64>::from_fn(a.nrows(), d, |i, k| a[(i, k)] * inv[k]);
         let bs = Mat::<f64>::from_fn(b.nrows(), d, |j, k| b[(j, k)] * inv[k]);
-        let na: Vec<f64> = (0..a.nrows()).map(|i| (0..d).map(|k| as_[(i, k)].powi(2)).sum()).collect();
-        let nb: Vec<f64> = (0..b.nrows()).map(|j| (0..d).map(|k| bs[(j, k)].powi(2)).sum()).collect();
+        let na: Vec<f64> = (0..a.nrows())
+            .map(|i| (0..d).map(|k| as_[(i, k)].powi(2)).sum())
+            .collect();
+        let nb: Vec<f64> = (0..b.nrows())
+            .map(|j| (0..d).map(|k| bs[(j, k)].powi(2)).sum())
+            .collect();
         let mut r2 = Mat::<f64>::zeros(a.nrows(), b.nrows());
         gemm(&mut r2, false, as_.as_ref(), bs.transpose(), -2.0);
         for j in 0..b.nrows() {
@@ -87,7 +91,11 @@ impl Matern52 {
         let mut k = self.sq_dist(a, b, same);
         let mut psi = Mat::<f64>::zeros(k.nrows(), k.ncols());
         for j in 0..k.ncols() {
-            let op = Fill { r2: k.col_as_slice_mut(j), psi: Some(psi.col_as_slice_mut(j)), scale: self.scale };
+            let op = Fill {
+                r2: k.col_as_slice_mut(j),
+                psi: Some(psi.col_as_slice_mut(j)),
+                scale: self.scale,
+            };
             pulp::Arch::new().dispatch(op);
         }
         KernelEval { k, psi }
@@ -97,7 +105,11 @@ impl Matern52 {
     pub fn matrix_only(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
         let mut k = self.sq_dist(a, b, false);
         for j in 0..k.ncols() {
-            pulp::Arch::new().dispatch(Fill { r2: k.col_as_slice_mut(j), psi: None, scale: self.scale });
+            pulp::Arch::new().dispatch(Fill {
+                r2: k.col_as_slice_mut(j),
+                psi: None,
+                scale: self.scale,
+            });
         }
         k
     }
@@ -157,7 +169,12 @@ impl Matern52 {
             }
             ls_bar[k] = acc * il2 / l;
         }
-        KernelGrad { a: a_bar, b: b_bar, lengthscale: ls_bar, scale: scale_bar }
+        KernelGrad {
+            a: a_bar,
+            b: b_bar,
+            lengthscale: ls_bar,
+            scale: scale_bar,
+        }
     }
 }
 
@@ -202,8 +219,8 @@ impl pulp::WithSimd for Fill<'_> {
 /// bits. Arguments past 700 return 0 (true value below $10^{-304}$).
 #[inline(always)]
 pub fn exp_neg(x: f64) -> f64 {
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10_f64;
     const INV_LN2: f64 = std::f64::consts::LOG2_E;
     let xc = x.min(700.0);
     let n = (-xc * INV_LN2).round();
@@ -258,14 +275,23 @@ mod tests {
     fn setup(seed: u64) -> (Matern52, Mat<f64>, Mat<f64>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let d = 4;
-        let k = Matern52 { scale: 1.3, lengthscale: (0..d).map(|_| 0.5 + rng.random::<f64>()).collect() };
+        let k = Matern52 {
+            scale: 1.3,
+            lengthscale: (0..d).map(|_| 0.5 + rng.random::<f64>()).collect(),
+        };
         let a = Mat::<f64>::from_fn(7, d, |_, _| rng.random::<f64>() * 2.0 - 1.0);
         let b = Mat::<f64>::from_fn(5, d, |_, _| rng.random::<f64>() * 2.0 - 1.0);
         (k, a, b)
     }
 
     fn direct(k: &Matern52, x: &[f64], y: &[f64]) -> f64 {
-        let r = x.iter().zip(y).zip(&k.lengthscale).map(|((a, b), l)| ((a - b) / l).powi(2)).sum::<f64>().sqrt();
+        let r = x
+            .iter()
+            .zip(y)
+            .zip(&k.lengthscale)
+            .map(|((a, b), l)| ((a - b) / l).powi(2))
+            .sum::<f64>()
+            .sqrt();
         k.scale * (1.0 + SQRT5 * r + 5.0 / 3.0 * r * r) * (-SQRT5 * r).exp()
     }
 
@@ -298,7 +324,9 @@ mod tests {
         let w = Mat::<f64>::from_fn(a.nrows(), b.nrows(), |_, _| rng.random::<f64>() - 0.5);
         let f = |k: &Matern52, a: &Mat<f64>, b: &Mat<f64>| -> f64 {
             let m = k.matrix(a.as_ref(), b.as_ref(), false).k;
-            (0..a.nrows()).map(|i| (0..b.nrows()).map(|j| w[(i, j)] * m[(i, j)]).sum::<f64>()).sum()
+            (0..a.nrows())
+                .map(|i| (0..b.nrows()).map(|j| w[(i, j)] * m[(i, j)]).sum::<f64>())
+                .sum()
         };
         let ev = k.matrix(a.as_ref(), b.as_ref(), false);
         let g = k.backward(a.as_ref(), b.as_ref(), &ev, w.as_ref());

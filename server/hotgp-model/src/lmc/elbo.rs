@@ -1,8 +1,7 @@
 //! The evidence lower bound and its exact gradient.
 //!
 //! For a batch of `B` inputs and a data set of size `N` (GPyTorch's `num_data`):
-//! $$\mathcal L = \frac1B\sum_{b} \mathbb E_{q}\ln \mathcal N(y_b \mid f(x_b), \Sigma_n)
-//!   - \frac1N\sum_q \mathrm{KL}(q(v_q)\,\Vert\,\mathcal N(0, I)),$$
+//! $$\mathcal L = \frac1B\sum_{b} \mathbb E_{q}\ln \mathcal N(y_b \mid f(x_b), \Sigma_n) - \frac1N\sum_q \mathrm{KL}(q(v_q)\,\Vert\,\mathcal N(0, I)),$$
 //! which equals GPyTorch's `VariationalELBO` for diagonal noise. With
 //! $\Lambda = \Sigma_n^{-1}$, residuals $E = Y - M_g A$ ($M_g$: `B × Q` latent means) and
 //! latent variances $V$ (`B × Q`), the gradient of the loss $-\mathcal L$ is
@@ -99,7 +98,12 @@ pub fn elbo(
     let kl: f64 = fwd.iter().map(|f| f.kl).sum();
     let max_jitter = fwd.iter().map(|f| f.jitter).fold(0.0, f64::max);
     let ell = ell_sum / bsz as f64;
-    let value = ElboValue { elbo: ell - kl / num_data, expected_log_lik: ell, kl, jitter: max_jitter };
+    let value = ElboValue {
+        elbo: ell - kl / num_data,
+        expected_log_lik: ell,
+        kl,
+        jitter: max_jitter,
+    };
     let Some(grad) = grad else { return Ok(value) };
     assert_eq!(grad.len(), l.len(), "gradient buffer length");
     let inv_b = 1.0 / bsz as f64;

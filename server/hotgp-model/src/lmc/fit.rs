@@ -58,7 +58,11 @@ pub struct ResidualGp {
 impl ResidualGp {
     /// An unfitted GP.
     pub fn new(config: GpConfig) -> Self {
-        Self { config, params: None, adam: None }
+        Self {
+            config,
+            params: None,
+            adam: None,
+        }
     }
 
     /// Jitter settings from the config.
@@ -78,7 +82,13 @@ impl ResidualGp {
             Mixer::Learned => (c.num_latents.unwrap_or(t), c.noise_rank.min(t)),
             Mixer::Identity => (t, 0),
         };
-        Layout { d, t, q, m: c.num_inducing.min(n), r }
+        Layout {
+            d,
+            t,
+            q,
+            m: c.num_inducing.min(n),
+            r,
+        }
     }
 
     /// Precompute for prediction.
@@ -115,7 +125,11 @@ impl ResidualGp {
         let mask = trainable_mask(cfg, &layout);
         let mut order: Vec<usize> = (0..n).collect();
         let mut grad = vec![0.0; layout.len()];
-        let mut report = GpFitReport { num_points: n, warm_start: warm, ..Default::default() };
+        let mut report = GpFitReport {
+            num_points: n,
+            warm_start: warm,
+            ..Default::default()
+        };
         let bs = cfg.batch_size.max(1);
         for epoch in 0..cfg.max_epochs.max(1) {
             if cfg.variational_update == VariationalUpdate::ClosedForm {
@@ -191,9 +205,14 @@ fn trainable_mask(cfg: &GpConfig, l: &Layout) -> Vec<bool> {
 fn initialize(cfg: &GpConfig, l: Layout, x: MatRef<'_, f64>, y: MatRef<'_, f64>, rng: &mut ChaCha8Rng) -> GpParams {
     let (n, t) = (x.nrows(), l.t);
     let z = kmeans(x, l.m, cfg.kmeans_iters, rng);
-    let means: Vec<f64> = (0..t).map(|k| (0..n).map(|i| y[(i, k)]).sum::<f64>() / n as f64).collect();
+    let means: Vec<f64> = (0..t)
+        .map(|k| (0..n).map(|i| y[(i, k)]).sum::<f64>() / n as f64)
+        .collect();
     let cov = nalgebra::DMatrix::<f64>::from_fn(t, t, |a, b| {
-        (0..n).map(|i| (y[(i, a)] - means[a]) * (y[(i, b)] - means[b])).sum::<f64>() / n as f64
+        (0..n)
+            .map(|i| (y[(i, a)] - means[a]) * (y[(i, b)] - means[b]))
+            .sum::<f64>()
+            / n as f64
     });
     let eig = nalgebra::SymmetricEigen::new(cov.clone());
     let mut idx: Vec<usize> = (0..t).collect();
@@ -237,14 +256,19 @@ fn initialize(cfg: &GpConfig, l: Layout, x: MatRef<'_, f64>, y: MatRef<'_, f64>,
     let task = (0..t)
         .map(|j| {
             let low: f64 = (0..l.r).map(|r| factor[(j, r)].powi(2)).sum();
-            ((1.0 - rho) * cov[(j, j)] - low - global).max(0.05 * (1.0 - rho) * cov[(j, j)]).max(cfg.noise_floor * 2.0)
+            ((1.0 - rho) * cov[(j, j)] - low - global)
+                .max(0.05 * (1.0 - rho) * cov[(j, j)])
+                .max(cfg.noise_floor * 2.0)
         })
         .collect();
     let mut p = GpParams::zeros(l, cfg.noise_floor);
     let ls = (l.d as f64).sqrt();
     for q in 0..l.q {
         let lat = Latent {
-            kernel: Matern52 { scale: scales[q], lengthscale: vec![ls; l.d] },
+            kernel: Matern52 {
+                scale: scales[q],
+                lengthscale: vec![ls; l.d],
+            },
             z: z.clone(),
             m: vec![0.0; l.m],
             c: Mat::<f64>::identity(l.m, l.m),
@@ -380,6 +404,12 @@ fn closed_form_sweep(
 
 /// Test hook: one closed-form sweep (panics on numerical failure).
 #[cfg(test)]
-pub(crate) fn closed_form_sweep_for_tests(p: &mut GpParams, x: MatRef<'_, f64>, y: MatRef<'_, f64>, num_data: f64, jitter: Jitter) {
+pub(crate) fn closed_form_sweep_for_tests(
+    p: &mut GpParams,
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    num_data: f64,
+    jitter: Jitter,
+) {
     closed_form_sweep(p, x, y, num_data, jitter).expect("closed-form sweep");
 }

@@ -201,7 +201,11 @@ pub struct GpParams {
 impl GpParams {
     /// Zero parameters for `layout`.
     pub fn zeros(layout: Layout, noise_floor: f64) -> Self {
-        Self { layout, flat: vec![0.0; layout.len()], noise_floor }
+        Self {
+            layout,
+            flat: vec![0.0; layout.len()],
+            noise_floor,
+        }
     }
 
     /// Noise constraint.

@@ -75,7 +75,15 @@ impl GpPredictor {
         let noise = (0..t * t)
             .map(|ij| sn[(ij / t, ij % t)] + if ij / t == ij % t { jitter.output } else { 0.0 })
             .collect();
-        Ok(Self { latents, at, aa, noise, latent_jitter: jitter.latent, t, d: l.d })
+        Ok(Self {
+            latents,
+            at,
+            aa,
+            noise,
+            latent_jitter: jitter.latent,
+            t,
+            d: l.d,
+        })
     }
 
     /// Number of outputs.

@@ -40,7 +40,9 @@ fn random_params(l: Layout, rng: &mut ChaCha8Rng) -> GpParams {
 
 fn data(n: usize, d: usize, t: usize, rng: &mut ChaCha8Rng) -> (Mat<f64>, Mat<f64>) {
     let x = Mat::<f64>::from_fn(n, d, |_, _| 2.0 * rng.random::<f64>() - 1.0);
-    let y = Mat::<f64>::from_fn(n, t, |i, k| (x[(i, 0)] * (k + 1) as f64).sin() + 0.3 * rng.random::<f64>());
+    let y = Mat::<f64>::from_fn(n, t, |i, k| {
+        (x[(i, 0)] * (k + 1) as f64).sin() + 0.3 * rng.random::<f64>()
+    });
     (x, y)
 }
 
@@ -49,10 +51,21 @@ fn data(n: usize, d: usize, t: usize, rng: &mut ChaCha8Rng) -> (Mat<f64>, Mat<f6
 #[test]
 fn elbo_gradient_matches_central_differences_for_every_parameter() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let l = Layout { d: 3, t: 3, q: 2, m: 4, r: 2 };
+    let l = Layout {
+        d: 3,
+        t: 3,
+        q: 2,
+        m: 4,
+        r: 2,
+    };
     let p = random_params(l, &mut rng);
     let (x, y) = data(7, l.d, l.t, &mut rng);
-    let jit = Jitter { kzz: 1e-6, max: 1e-6, latent: 0.0, output: 1e-3 };
+    let jit = Jitter {
+        kzz: 1e-6,
+        max: 1e-6,
+        latent: 0.0,
+        output: 1e-3,
+    };
     let mut g = vec![0.0; l.len()];
     elbo(&p, x.as_ref(), y.as_ref(), 20.0, jit, Some(&mut g)).unwrap();
     let (_, _, _, _, co) = l.latent_fields();
@@ -76,7 +89,11 @@ fn elbo_gradient_matches_central_differences_for_every_parameter() {
         let fp = elbo(&pp, x.as_ref(), y.as_ref(), 20.0, jit, None).unwrap().elbo;
         let fm = elbo(&pm, x.as_ref(), y.as_ref(), 20.0, jit, None).unwrap().elbo;
         let fd = -(fp - fm) / (2.0 * h);
-        assert!((fd - g[i]).abs() <= 1e-6 * (1.0 + fd.abs()), "param {i}: fd {fd:e} analytic {:e}", g[i]);
+        assert!(
+            (fd - g[i]).abs() <= 1e-6 * (1.0 + fd.abs()),
+            "param {i}: fd {fd:e} analytic {:e}",
+            g[i]
+        );
         checked += 1;
     }
     // 2 latents × (1 + 3 + 12 + 4 + 10 lower-C) + 6 (A) + 3 + 1 + 6 (noise).
@@ -100,8 +117,13 @@ fn exact_lml_and_mean(x: &Mat<f64>, y: &[f64], k: &Matern52, a: f64, s2: f64, xs
     let logdet: f64 = (0..n).map(|i| 2.0 * ch.l[(i, i)].ln()).sum();
     crate::linalg::solve_lower_transpose(ch.l.as_ref(), &mut alpha);
     let ksx = k.matrix_only(xs.as_ref(), x.as_ref());
-    let mean = (0..xs.nrows()).map(|i| a * a * (0..n).map(|j| ksx[(i, j)] * alpha[(j, 0)]).sum::<f64>()).collect();
-    (-0.5 * (quad + logdet + n as f64 * (2.0 * std::f64::consts::PI).ln()), mean)
+    let mean = (0..xs.nrows())
+        .map(|i| a * a * (0..n).map(|j| ksx[(i, j)] * alpha[(j, 0)]).sum::<f64>())
+        .collect();
+    (
+        -0.5 * (quad + logdet + n as f64 * (2.0 * std::f64::consts::PI).ln()),
+        mean,
+    )
 }
 
 /// With Z = X and the optimal q(v), the sparse bound is tight: the ELBO equals the exact
@@ -113,18 +135,44 @@ fn sparse_gp_with_inducing_at_data_equals_exact_gp_and_bounds_it_otherwise() {
     let n = 25;
     let (x, y) = data(n, 2, 1, &mut rng);
     let yv: Vec<f64> = (0..n).map(|i| y[(i, 0)]).collect();
-    let kern = Matern52 { scale: 1.2, lengthscale: vec![0.7, 1.1] };
+    let kern = Matern52 {
+        scale: 1.2,
+        lengthscale: vec![0.7, 1.1],
+    };
     let (a, tau, g) = (0.9, 0.08, 0.02);
     let xs = Mat::<f64>::from_fn(5, 2, |_, _| rng.random::<f64>());
     let (lml, exact_mean) = exact_lml_and_mean(&x, &yv, &kern, a, tau + g, &xs);
-    let jit = Jitter { kzz: 1e-10, max: 1e-10, latent: 0.0, output: 0.0 };
+    let jit = Jitter {
+        kzz: 1e-10,
+        max: 1e-10,
+        latent: 0.0,
+        output: 0.0,
+    };
     for m in [n, 8] {
-        let l = Layout { d: 2, t: 1, q: 1, m, r: 0 };
+        let l = Layout {
+            d: 2,
+            t: 1,
+            q: 1,
+            m,
+            r: 0,
+        };
         let mut p = GpParams::zeros(l, 1e-6);
         let z = Mat::<f64>::from_fn(m, 2, |i, k| x[(i, k)]);
-        p.set_latent(0, &Latent { kernel: kern.clone(), z, m: vec![0.0; m], c: Mat::identity(m, m) });
+        p.set_latent(
+            0,
+            &Latent {
+                kernel: kern.clone(),
+                z,
+                m: vec![0.0; m],
+                c: Mat::identity(m, m),
+            },
+        );
         p.set_mix(&Mat::from_fn(1, 1, |_, _| a));
-        p.set_noise(&Noise { task: vec![tau], global: g, factor: Mat::zeros(1, 0) });
+        p.set_noise(&Noise {
+            task: vec![tau],
+            global: g,
+            factor: Mat::zeros(1, 0),
+        });
         closed_form_sweep_for_tests(&mut p, x.as_ref(), y.as_ref(), n as f64, jit);
         let e = elbo(&p, x.as_ref(), y.as_ref(), n as f64, jit, None).unwrap().elbo * n as f64;
         if m == n {
@@ -144,10 +192,21 @@ fn sparse_gp_with_inducing_at_data_equals_exact_gp_and_bounds_it_otherwise() {
 #[test]
 fn closed_form_update_is_a_stationary_point_for_one_latent() {
     let mut rng = ChaCha8Rng::seed_from_u64(8);
-    let l = Layout { d: 2, t: 3, q: 1, m: 5, r: 1 };
+    let l = Layout {
+        d: 2,
+        t: 3,
+        q: 1,
+        m: 5,
+        r: 1,
+    };
     let mut p = random_params(l, &mut rng);
     let (x, y) = data(30, l.d, l.t, &mut rng);
-    let jit = Jitter { kzz: 1e-6, max: 1e-6, latent: 0.0, output: 0.0 };
+    let jit = Jitter {
+        kzz: 1e-6,
+        max: 1e-6,
+        latent: 0.0,
+        output: 0.0,
+    };
     let before = elbo(&p, x.as_ref(), y.as_ref(), 30.0, jit, None).unwrap().elbo;
     closed_form_sweep_for_tests(&mut p, x.as_ref(), y.as_ref(), 30.0, jit);
     let mut g = vec![0.0; l.len()];
@@ -163,16 +222,29 @@ fn closed_form_update_is_a_stationary_point_for_one_latent() {
 #[test]
 fn predictor_matches_the_training_forward_pass() {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
-    let l = Layout { d: 3, t: 4, q: 3, m: 6, r: 2 };
+    let l = Layout {
+        d: 3,
+        t: 4,
+        q: 3,
+        m: 6,
+        r: 2,
+    };
     let p = random_params(l, &mut rng);
     let (x, _) = data(9, l.d, l.t, &mut rng);
-    let jit = Jitter { kzz: 1e-6, max: 1e-6, latent: 0.0, output: 1e-4 };
+    let jit = Jitter {
+        kzz: 1e-6,
+        max: 1e-6,
+        latent: 0.0,
+        output: 1e-4,
+    };
     let pred = GpPredictor::new(&p, jit).unwrap().predict(x.as_ref());
     let a = p.mix();
     let sn = p.noise().covariance();
     for i in 0..x.nrows() {
         let xi = x.subrows(i, 1);
-        let fw: Vec<_> = (0..l.q).map(|q| p.latent(q).forward(xi, jit.kzz, jit.max, 0.0).unwrap()).collect();
+        let fw: Vec<_> = (0..l.q)
+            .map(|q| p.latent(q).forward(xi, jit.kzz, jit.max, 0.0).unwrap())
+            .collect();
         for r in 0..l.t {
             let m: f64 = (0..l.q).map(|q| a[(q, r)] * fw[q].mean[0]).sum();
             assert!((pred.mean_of(i)[r] - m).abs() < 1e-10);

@@ -26,6 +26,7 @@ mod matmul;
 pub mod mlp;
 mod ops;
 mod train;
+mod vexp;
 
 pub use ensemble::{EnsembleConfig, EnsembleParams, EnsembleReport, GaussianEnsemble};
 pub use mlp::{GaussianMlp, MeanLogVar, MlpParams, MlpReport};

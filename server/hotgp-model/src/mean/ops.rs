@@ -6,6 +6,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, Par};
 
 use super::matmul::{clear_upper_registers, operand, MatMul};
+use super::vexp;
 
 /// The contiguous f64 values of a tensor's storage.
 fn values<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f64]> {
@@ -160,7 +161,7 @@ impl CustomOp1 for Silu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        map1(s, l, "hotgp silu", |z| z / (1.0 + (-z).exp()))
+        map1(s, l, "hotgp silu", |z| z / (1.0 + vexp::exp(-z)))
     }
 
     /// `silu'(z) = σ(z) · (1 + z · (1 − σ(z)))`, with `σ(z) = silu(z) / z` read off the

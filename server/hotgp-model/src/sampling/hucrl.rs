@@ -30,11 +30,7 @@ fn check_beta(beta: f64) -> Result<(), ModelError> {
 /// The reward is the conditional mean of `r` given the hallucinated state change: the
 /// reward the model believes goes with that state. Computed without an inverse as
 /// `r = μ_r + β (L_ss⁻¹ Σ_sr) · η`. Consumes no randomness.
-pub(crate) fn draw_hucrl(
-    pred: &Prediction,
-    beta: f64,
-    eta: Option<&[f64]>,
-) -> Result<Vec<f64>, ModelError> {
+pub(crate) fn draw_hucrl(pred: &Prediction, beta: f64, eta: Option<&[f64]>) -> Result<Vec<f64>, ModelError> {
     check_beta(beta)?;
     let (n, t) = (pred.n, pred.t);
     let d = t - 1;

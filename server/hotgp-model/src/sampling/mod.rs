@@ -45,8 +45,6 @@ pub mod truncnorm;
 #[cfg(test)]
 mod tests;
 
-pub use hucrl::{
-    hucrl_random_search, HUCRL_DEFAULT_BETA, HUCRL_DEFAULT_CLIP, HUCRL_DEFAULT_NUM_SAMPLES,
-};
+pub use hucrl::{hucrl_random_search, HUCRL_DEFAULT_BETA, HUCRL_DEFAULT_CLIP, HUCRL_DEFAULT_NUM_SAMPLES};
 pub use rules::{draw, RewardScale, Rule};
 pub use truncnorm::{open_uniform, TruncStdNormal};

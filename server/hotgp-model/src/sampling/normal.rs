@@ -181,11 +181,7 @@ mod tests {
             (1e-300, -37.0470962993612),
         ];
         for (p, want) in ppf_cases {
-            assert!(
-                close(ppf(p), want, 1e-15),
-                "ppf({p}) = {} want {want}",
-                ppf(p)
-            );
+            assert!(close(ppf(p), want, 1e-15), "ppf({p}) = {} want {want}", ppf(p));
             assert!(close(isf(p), -want, 1e-15), "isf({p})");
         }
         assert_eq!(ppf(0.5), 0.0);
@@ -241,10 +237,7 @@ mod tests {
             }
             let x = ppf(p);
             let back = cdf(x);
-            assert!(
-                close(back, p, 1e-13 * (1.0 + x * x)),
-                "Φ(Φ⁻¹({p})) = {back}"
-            );
+            assert!(close(back, p, 1e-13 * (1.0 + x * x)), "Φ(Φ⁻¹({p})) = {back}");
             let up = sf(isf(p));
             assert!(close(up, p, 1e-13 * (1.0 + x * x)), "Φc(Φc⁻¹({p})) = {up}");
         }

@@ -88,12 +88,7 @@ pub enum Rule {
 ///   the point), invalid percentiles, `β`, or a missing/ill-sized/out-of-range `eta`;
 /// * [`ModelError::NotPositiveDefinite`] if a per-point Cholesky fails even with jitter;
 ///   its `index` is the pivot in the flattened `n·t` outputs, i.e. `point · t + output`.
-pub fn draw(
-    rule: &Rule,
-    pred: &Prediction,
-    eta: Option<&[f64]>,
-    rng: &mut impl Rng,
-) -> Result<Vec<f64>, ModelError> {
+pub fn draw(rule: &Rule, pred: &Prediction, eta: Option<&[f64]>, rng: &mut impl Rng) -> Result<Vec<f64>, ModelError> {
     validate_prediction(pred)?;
     let out = match *rule {
         Rule::Mean => pred.mean.clone(),
@@ -259,11 +254,9 @@ fn draw_hot_gp(
         if sample_state && d > 0 {
             // Schur complement Σ_ss − Σ_sr Σ_srᵀ / Σ_rr (lower triangle).
             let schur = |a: usize, b: usize| c[a * t + b] - c[a * t + d] * c[b * t + d] / srr;
-            cholesky_jittered(d, schur, &mut l).map_err(|(pivot, jitter)| {
-                ModelError::NotPositiveDefinite {
-                    index: i * t + pivot,
-                    jitter_tried: jitter,
-                }
+            cholesky_jittered(d, schur, &mut l).map_err(|(pivot, jitter)| ModelError::NotPositiveDefinite {
+                index: i * t + pivot,
+                jitter_tried: jitter,
             })?;
             for x in xi.iter_mut() {
                 *x = rng.sample(StandardNormal);

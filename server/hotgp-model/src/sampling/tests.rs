@@ -91,11 +91,7 @@ fn assert_gaussian_moments(rows: &[f64], k: usize, center: &[f64], cov: &[f64], 
     let (m, s) = moments(rows, k, center);
     for a in 0..k {
         let se = (cov[a * k + a] / n).sqrt();
-        assert!(
-            m[a].abs() < 5.0 * se,
-            "{what}: mean offset {a} = {} (se {se})",
-            m[a]
-        );
+        assert!(m[a].abs() < 5.0 * se, "{what}: mean offset {a} = {} (se {se})", m[a]);
         for b in 0..k {
             let c = cov[a * k + b];
             let se = ((cov[a * k + a] * cov[b * k + b] + c * c) / n).sqrt();
@@ -156,8 +152,7 @@ fn hot_gp_conditioning_identity_holds_exactly() {
     for scale in [RewardScale::StdDev, RewardScale::Variance] {
         for (q_lo, q_hi) in [(0.1, 1.0), (0.5, 1.0), (0.3, 0.9), (0.999, 1.0)] {
             let tn = TruncStdNormal::from_percentiles(q_lo, q_hi).expect("valid");
-            let y =
-                draw(&hot_gp(q_lo, q_hi, false, scale), &pred, None, &mut rng(5)).expect("valid");
+            let y = draw(&hot_gp(q_lo, q_hi, false, scale), &pred, None, &mut rng(5)).expect("valid");
             for i in 0..pred.n {
                 let (m, c, yi) = (pred.mean_of(i), pred.cov_of(i), &y[i * t..(i + 1) * t]);
                 let srr = c[d * t + d];
@@ -175,10 +170,7 @@ fn hot_gp_conditioning_identity_holds_exactly() {
                 };
                 let z = dr / sigma;
                 let slack = 1e-12 * (1.0 + z.abs() + m[d].abs() / sigma);
-                assert!(
-                    z >= tn.lo() - slack && z <= tn.hi() + slack,
-                    "z = {z} outside band"
-                );
+                assert!(z >= tn.lo() - slack && z <= tn.hi() + slack, "z = {z} outside band");
             }
         }
     }
@@ -197,13 +189,7 @@ fn hot_gp_state_sampling_has_the_conditional_covariance() {
     }
     let pred = repeated(&mean, &cov, N_STAT);
     for (q_lo, q_hi) in [(0.3, 1.0), (0.9, 1.0), (0.05, 0.5)] {
-        let y = draw(
-            &hot_gp(q_lo, q_hi, true, RewardScale::StdDev),
-            &pred,
-            None,
-            &mut rng(6),
-        )
-        .expect("valid");
+        let y = draw(&hot_gp(q_lo, q_hi, true, RewardScale::StdDev), &pred, None, &mut rng(6)).expect("valid");
         // Residuals about the conditional mean given each draw's own r'.
         let mut resid = Vec::with_capacity(N_STAT * d);
         for yi in y.chunks_exact(t) {
@@ -220,13 +206,7 @@ fn hot_gp_state_sampling_has_the_conditional_covariance() {
 fn hot_gp_full_band_with_state_sampling_is_the_joint_gaussian() {
     let (mean, cov) = correlated_point();
     let pred = repeated(&mean, &cov, N_STAT);
-    let y = draw(
-        &hot_gp(0.0, 1.0, true, RewardScale::StdDev),
-        &pred,
-        None,
-        &mut rng(7),
-    )
-    .expect("valid");
+    let y = draw(&hot_gp(0.0, 1.0, true, RewardScale::StdDev), &pred, None, &mut rng(7)).expect("valid");
     assert_gaussian_moments(&y, 4, &mean, &cov, "hot_gp(0, 1)");
 }
 
@@ -242,23 +222,14 @@ fn optimistic_independent_decorrelates_states_from_reward() {
         reward_scale: RewardScale::StdDev,
     };
     let y_ind = draw(&indep, &pred, None, &mut rng(8)).expect("valid");
-    let y_hot = draw(
-        &hot_gp(0.0, 1.0, true, RewardScale::StdDev),
-        &pred,
-        None,
-        &mut rng(8),
-    )
-    .expect("valid");
+    let y_hot = draw(&hot_gp(0.0, 1.0, true, RewardScale::StdDev), &pred, None, &mut rng(8)).expect("valid");
     let r_ind = column(&y_ind, t, d);
     let r_hot = column(&y_hot, t, d);
     for j in 0..d {
         let want = cov[j * t + d] / (cov[j * t + j] * cov[d * t + d]).sqrt();
         // se of a sample correlation ≈ (1 − ρ²)/sqrt(N).
         let c_ind = corr(&column(&y_ind, t, j), &r_ind);
-        assert!(
-            c_ind.abs() < 5.0 / n.sqrt(),
-            "independent dim {j}: corr {c_ind}"
-        );
+        assert!(c_ind.abs() < 5.0 / n.sqrt(), "independent dim {j}: corr {c_ind}");
         let c_hot = corr(&column(&y_hot, t, j), &r_hot);
         let se = (1.0 - want * want) / n.sqrt();
         assert!(
@@ -378,10 +349,7 @@ fn hucrl_hallucinates_along_the_cholesky_factor() {
         let ds = &l * &e * beta;
         for j in 0..d {
             let got = y[i * t + j] - m[j];
-            assert!(
-                (got - ds[j]).abs() <= 1e-12 * (1.0 + ds[j].abs()),
-                "point {i} dim {j}"
-            );
+            assert!((got - ds[j]).abs() <= 1e-12 * (1.0 + ds[j].abs()), "point {i} dim {j}");
         }
         let dr = ssr.dot(&sss.cholesky().expect("SPD").solve(&ds));
         let got = y[i * t + d] - m[d];
@@ -415,11 +383,7 @@ fn hucrl_random_search_picks_the_best_candidate() {
     assert_eq!(rounds.len(), 7);
     for i in 0..n {
         let (m, c) = (pred.mean_of(i), pred.cov_of(i));
-        assert_eq!(
-            &rounds[0][i * d..(i + 1) * d],
-            &m[..d],
-            "candidate 0 is the mean"
-        );
+        assert_eq!(&rounds[0][i * d..(i + 1) * d], &m[..d], "candidate 0 is the mean");
         let mut best = (f64::NEG_INFINITY, 0);
         for (k, round) in rounds.iter().enumerate() {
             let cand = &round[i * d..(i + 1) * d];
@@ -473,10 +437,7 @@ fn invalid_inputs_give_typed_errors() {
     ));
     let mut p = good.clone();
     p.cov[10] = f64::INFINITY;
-    assert!(matches!(
-        draw(&hot, &p, None, g),
-        Err(ModelError::NonFinite { .. })
-    ));
+    assert!(matches!(draw(&hot, &p, None, g), Err(ModelError::NonFinite { .. })));
     let mut p = good.clone();
     p.cov[3 * 9 + 8] = 0.0;
     match draw(&hot, &p, None, g) {
@@ -512,13 +473,7 @@ fn invalid_inputs_give_typed_errors() {
         Err(ModelError::Dimension { .. })
     ));
 
-    for (q_lo, q_hi) in [
-        (f64::NAN, 1.0),
-        (0.5, 0.5),
-        (0.7, 0.2),
-        (-0.1, 1.0),
-        (0.1, 1.1),
-    ] {
+    for (q_lo, q_hi) in [(f64::NAN, 1.0), (0.5, 0.5), (0.7, 0.2), (-0.1, 1.0), (0.1, 1.1)] {
         for rule in [
             hot_gp(q_lo, q_hi, true, RewardScale::StdDev),
             Rule::OptimisticIndependent {
@@ -528,10 +483,7 @@ fn invalid_inputs_give_typed_errors() {
             },
         ] {
             assert!(
-                matches!(
-                    draw(&rule, &good, None, g),
-                    Err(ModelError::InvalidParameter { .. })
-                ),
+                matches!(draw(&rule, &good, None, g), Err(ModelError::InvalidParameter { .. })),
                 "{rule:?}"
             );
         }
@@ -556,10 +508,7 @@ fn invalid_inputs_give_typed_errors() {
     }
     for beta in [-1.0, f64::NAN, f64::INFINITY] {
         let r = draw(&Rule::Hucrl { beta }, &good, Some(&ok_eta), g);
-        assert!(matches!(
-            r,
-            Err(ModelError::InvalidParameter { name: "beta", .. })
-        ));
+        assert!(matches!(r, Err(ModelError::InvalidParameter { name: "beta", .. })));
     }
 
     // Indefinite covariance at point 1: the pivot in the flattened outputs is reported.
@@ -582,12 +531,7 @@ fn invalid_inputs_give_typed_errors() {
         mean: vec![0.0],
         cov: vec![f64::MAX / 2.0],
     };
-    let r = draw(
-        &hot_gp(0.99, 1.0, false, RewardScale::Variance),
-        &p,
-        None,
-        g,
-    );
+    let r = draw(&hot_gp(0.99, 1.0, false, RewardScale::Variance), &p, None, g);
     assert!(matches!(r, Err(ModelError::NonFinite { .. })), "{r:?}");
 
     // Random search: reward_at must return n finite rewards; its errors propagate.
@@ -678,8 +622,7 @@ fn rules_round_trip_through_serde() {
         let back: Rule = serde_json::from_str(&s).expect("deserializable");
         assert_eq!(back, rule, "{s}");
     }
-    let parsed: Rule =
-        serde_json::from_str(r#"{"hot_gp": {"q_lo": 0.1, "q_hi": 1.0}}"#).expect("defaults");
+    let parsed: Rule = serde_json::from_str(r#"{"hot_gp": {"q_lo": 0.1, "q_hi": 1.0}}"#).expect("defaults");
     assert_eq!(parsed, hot_gp(0.1, 1.0, false, RewardScale::StdDev));
     let parsed: Rule = serde_json::from_str(r#""mean""#).expect("unit variant");
     assert_eq!(parsed, Rule::Mean);
@@ -736,10 +679,7 @@ fn finiteness_scan_catches_every_position() {
             for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
                 let mut w = v.clone();
                 w[pos] = bad;
-                assert_eq!(
-                    rules::ensure_finite(&w, "v"),
-                    Err(ModelError::NonFinite { what: "v" })
-                );
+                assert_eq!(rules::ensure_finite(&w, "v"), Err(ModelError::NonFinite { what: "v" }));
             }
         }
     }

@@ -44,8 +44,7 @@ impl TruncStdNormal {
     /// # Errors
     /// [`ModelError::InvalidParameter`] if either is NaN, outside `[0, 1]`, or `q_lo ≥ q_hi`.
     pub fn from_percentiles(q_lo: f64, q_hi: f64) -> Result<Self, ModelError> {
-        let bad =
-            |name: &'static str, reason: String| ModelError::InvalidParameter { name, reason };
+        let bad = |name: &'static str, reason: String| ModelError::InvalidParameter { name, reason };
         if !(0.0..1.0).contains(&q_lo) {
             return Err(bad("q_lo", format!("must be in [0, 1), got {q_lo}")));
         }
@@ -53,10 +52,7 @@ impl TruncStdNormal {
             return Err(bad("q_hi", format!("must be in (0, 1], got {q_hi}")));
         }
         if q_lo >= q_hi {
-            return Err(bad(
-                "q_hi",
-                format!("must exceed q_lo = {q_lo}, got {q_hi}"),
-            ));
+            return Err(bad("q_hi", format!("must exceed q_lo = {q_lo}, got {q_hi}")));
         }
         Ok(Self {
             q_lo,
@@ -179,10 +175,7 @@ mod tests {
                 for _ in 0..n {
                     let z = tn.sample(&mut rng);
                     assert!(z.is_finite(), "non-finite draw for ({q_lo}, {q_hi})");
-                    assert!(
-                        z >= tn.lo() && z <= tn.hi(),
-                        "{z} outside band ({q_lo}, {q_hi})"
-                    );
+                    assert!(z >= tn.lo() && z <= tn.hi(), "{z} outside band ({q_lo}, {q_hi})");
                     sum += z;
                 }
                 // Sample mean within 5 standard errors of the analytic mean.
@@ -196,10 +189,7 @@ mod tests {
                 // The extreme uniforms the sampler can produce give finite values.
                 for u in [TWO_POW_M52 * 0.5, 1.0 - TWO_POW_M52 * 0.5] {
                     let z = tn.quantile(u);
-                    assert!(
-                        z.is_finite() && z >= tn.lo() && z <= tn.hi(),
-                        "u = {u}: {z}"
-                    );
+                    assert!(z.is_finite() && z >= tn.lo() && z <= tn.hi(), "u = {u}: {z}");
                 }
             }
         }
@@ -234,10 +224,7 @@ mod tests {
             let z = tn.ppf(u).expect("valid u");
             let s = normal::sf(z);
             let want = (1.0 - u) * 1e-6;
-            assert!(
-                (s - want).abs() <= 1e-9 * want,
-                "u = {u}: Φc(z) = {s}, want {want}"
-            );
+            assert!((s - want).abs() <= 1e-9 * want, "u = {u}: Φc(z) = {s}, want {want}");
         }
         assert_eq!(tn.ppf(1.0), Ok(f64::INFINITY));
         assert_eq!(tn.ppf(0.0), Ok(tn.lo()));
@@ -253,16 +240,8 @@ mod tests {
         ];
         for (q, mean, var) in cases {
             let tn = TruncStdNormal::from_percentiles(q, 1.0).expect("valid band");
-            assert!(
-                (tn.mean() - mean).abs() <= 1e-13 * mean,
-                "mean at {q}: {}",
-                tn.mean()
-            );
-            assert!(
-                (tn.var() - var).abs() <= 1e-12 * var,
-                "var at {q}: {}",
-                tn.var()
-            );
+            assert!((tn.mean() - mean).abs() <= 1e-13 * mean, "mean at {q}: {}", tn.mean());
+            assert!((tn.var() - var).abs() <= 1e-12 * var, "var at {q}: {}", tn.var());
         }
         let full = TruncStdNormal::from_percentiles(0.0, 1.0).expect("valid band");
         assert_eq!(full.mean(), 0.0);
@@ -291,10 +270,7 @@ mod tests {
         }
         let tn = TruncStdNormal::from_percentiles(0.1, 1.0).expect("valid band");
         for u in [f64::NAN, -1e-9, 1.0 + 1e-9] {
-            assert!(matches!(
-                tn.ppf(u),
-                Err(ModelError::InvalidParameter { .. })
-            ));
+            assert!(matches!(tn.ppf(u), Err(ModelError::InvalidParameter { .. })));
         }
     }
 
