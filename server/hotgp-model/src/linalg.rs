@@ -52,14 +52,16 @@ fn cholesky_seq(m: &mut Mat<f64>) -> Result<(), usize> {
     use faer::linalg::cholesky::llt::factor as llt;
     let n = m.nrows();
     let mut mem = MemBuffer::new(llt::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default()));
-    llt::cholesky_in_place(
+    let result = llt::cholesky_in_place(
         m.as_mut(),
         Default::default(),
         Par::Seq,
         MemStack::new(&mut mem),
         Default::default(),
     )
-    .map_err(|llt::LltError::NonPositivePivot { index }| index)?;
+    .map_err(|llt::LltError::NonPositivePivot { index }| index);
+    clear_upper_registers();
+    result?;
     for j in 0..n {
         for i in 0..j {
             m[(i, j)] = 0.0;
@@ -68,14 +70,32 @@ fn cholesky_seq(m: &mut Mat<f64>) -> Result<(), usize> {
     Ok(())
 }
 
+/// Clears the upper halves of the vector registers (`vzeroupper`) on x86-64 with AVX.
+///
+/// The AVX-512 GEMM kernels (faer's and the `gemm` crate's) return with the upper
+/// register state dirty; on this machine every later SSE-encoded instruction of the same
+/// thread then pays a transition penalty, which made glibc's scalar `exp` (candle's
+/// `exp`, `silu`, …) about 50× slower (630 ns instead of 12 ns per value). Call it after
+/// a GEMM on the thread that ran it.
+#[inline]
+pub fn clear_upper_registers() {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the AVX feature, the only requirement of `vzeroupper`, was detected.
+        unsafe { std::arch::x86_64::_mm256_zeroupper() }
+    }
+}
+
 /// Solve `L X = B` in place (`L` lower triangular).
 pub fn solve_lower(l: MatRef<'_, f64>, b: &mut Mat<f64>) {
     ts::solve_lower_triangular_in_place(l, b.as_mut(), Par::Seq);
+    clear_upper_registers();
 }
 
 /// Solve `Lᵀ X = B` in place (`L` lower triangular).
 pub fn solve_lower_transpose(l: MatRef<'_, f64>, b: &mut Mat<f64>) {
     ts::solve_upper_triangular_in_place(l.transpose(), b.as_mut(), Par::Seq);
+    clear_upper_registers();
 }
 
 /// `dst = alpha·a·b` (or `dst += ...` with `add`), sequential: callers parallelize over
@@ -83,6 +103,7 @@ pub fn solve_lower_transpose(l: MatRef<'_, f64>, b: &mut Mat<f64>) {
 pub fn gemm(dst: &mut Mat<f64>, add: bool, a: MatRef<'_, f64>, b: MatRef<'_, f64>, alpha: f64) {
     let acc = if add { Accum::Add } else { Accum::Replace };
     faer::linalg::matmul::matmul(dst.as_mut(), acc, a, b, alpha, Par::Seq);
+    clear_upper_registers();
 }
 
 /// Reverse mode through `L = chol(A)`.

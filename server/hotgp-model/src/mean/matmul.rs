@@ -7,21 +7,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, Layout, Shape, Tensor};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
-/// Clears the upper halves of the vector registers (`vzeroupper`) on x86-64 with AVX.
-///
-/// The AVX-512 GEMM kernels (faer's and the `gemm` crate's) return with the upper
-/// register state dirty; on this machine every later SSE-encoded instruction of the same
-/// thread then pays a transition penalty, which made glibc's scalar `exp` (candle's
-/// `exp`, `silu`, …) about 50× slower (630 ns instead of 12 ns per value). Call it after
-/// a GEMM on the thread that ran it.
-#[inline]
-pub(crate) fn clear_upper_registers() {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx") {
-        // SAFETY: the AVX feature, the only requirement of `vzeroupper`, was detected.
-        unsafe { std::arch::x86_64::_mm256_zeroupper() }
-    }
-}
+pub(crate) use crate::linalg::clear_upper_registers;
 
 /// `a · b` for 2-D f64 tensors, differentiable in both arguments.
 #[derive(Clone, Copy, Debug)]
