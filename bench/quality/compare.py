@@ -29,6 +29,7 @@ Writes ``bench/quality/out/results.md`` and ``results.json``.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -144,13 +145,16 @@ def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[s
 def reward_state_correlations(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
     """Held-out residual correlation of reward with each state dim vs the model's mean one."""
     resid = y - mean
-    emp = np.array([np.corrcoef(resid[:, j], resid[:, -1])[0, 1] for j in range(y.shape[1] - 1)])
+    with np.errstate(invalid="ignore", divide="ignore"):  # constant residual columns give 0
+        emp = np.array(
+            [np.corrcoef(resid[:, j], resid[:, -1])[0, 1] for j in range(y.shape[1] - 1)]
+        )
     sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
     pred = (cov[:, :-1, -1] / (sd[:, :-1] * sd[:, -1:])).mean(0)
     return {
         "empirical": np.nan_to_num(emp).tolist(),
         "predicted_mean": pred.tolist(),
-        "max_abs_empirical": float(np.nanmax(np.abs(emp))),
+        "max_abs_empirical": float(np.max(np.abs(np.nan_to_num(emp)))),
         "max_abs_predicted": float(np.max(np.abs(pred))),
     }
 
@@ -317,6 +321,14 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def tool_digest(tool: Path) -> str | None:
+    """SHA-256 of the Rust binary used (it is rebuilt often), or None if absent."""
+    try:
+        return hashlib.sha256(tool.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description="Held-out quality: Rust HOT-GP vs GPyTorch vs NN head."
@@ -356,6 +368,7 @@ def main() -> None:
             "quick": args.quick,
             "torch_threads": args.threads,
             "q_lo": Q_LO,
+            "rust_tool_sha256": tool_digest(args.tool) if not args.skip_rust else None,
         },
         "tasks": {},
     }

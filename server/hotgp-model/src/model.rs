@@ -49,6 +49,21 @@ pub enum ResidualSource {
     InSample,
 }
 
+/// How residuals are scaled before the GP sees them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ResidualScaling {
+    /// Divide each residual by the NN variance head's standard deviation at its input, so
+    /// the GP's homoscedastic likelihood sees roughly homoscedastic data; predictions are
+    /// scaled back per input (heteroscedastic noise with the GP's cross-output structure).
+    /// Measured on Reacher-v5 (5000/1000): held-out NLL −37.8 vs −38.9 without, same
+    /// coverage, so it is not the default yet.
+    NnStd,
+    /// Use the residuals as they are (the reference).
+    #[default]
+    None,
+}
+
 /// Everything that configures a model. Unknown keys are rejected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -63,6 +78,8 @@ pub struct ModelConfig {
     pub ensemble: EnsembleConfig,
     /// Where the GP's residuals come from.
     pub residuals: ResidualSource,
+    /// How residuals are scaled for the GP.
+    pub residual_scaling: ResidualScaling,
     /// Residuals the GP is fit to per refit (random subsample).
     pub gp_subsample: usize,
     /// Seed of every random choice in fitting (splits, init, minibatches).
@@ -77,6 +94,7 @@ impl Default for ModelConfig {
             gp: GpConfig::default(),
             ensemble: EnsembleConfig::default(),
             residuals: ResidualSource::HeldOut,
+            residual_scaling: ResidualScaling::None,
             gp_subsample: 1000,
             seed: 0,
         }
@@ -296,8 +314,11 @@ impl HotGpModel {
         pick.shuffle(&mut rng);
         pick.truncate(self.config.gp_subsample.max(2));
         let xs = Mat::<f64>::from_fn(pick.len(), x.ncols(), |i, j| x[(pick[i], j)]);
-        let nn_mean = self.nn.predict_mean(xs.as_ref())?;
-        let e = Mat::<f64>::from_fn(pick.len(), y.ncols(), |i, j| y[(pick[i], j)] - nn_mean[(i, j)]);
+        let (nn_mean, nn_lv) = self.nn.predict(xs.as_ref())?;
+        let scaling = self.config.residual_scaling;
+        let e = Mat::<f64>::from_fn(pick.len(), y.ncols(), |i, j| {
+            (y[(pick[i], j)] - nn_mean[(i, j)]) / residual_unit(scaling, nn_lv[(i, j)])
+        });
         let residual = Normalizer::fit(e.as_ref());
         let en = residual.apply(e.as_ref());
         let gp_report = self.gp.fit(xs.as_ref(), en.as_ref(), &mut rng)?;
@@ -379,8 +400,11 @@ impl HotGpModel {
         }
         let predictor = self.predictor.as_ref().ok_or(ModelError::NotFitted)?;
         let mut p = predictor.predict(x.as_ref());
-        let nn = self.nn.predict_mean(x.as_ref())?;
-        to_raw(&mut p, &norm.target, Some(&nn), &norm.residual);
+        let (nn, lv) = self.nn.predict(x.as_ref())?;
+        let unit = Mat::<f64>::from_fn(lv.nrows(), lv.ncols(), |i, j| {
+            residual_unit(self.config.residual_scaling, lv[(i, j)])
+        });
+        to_raw(&mut p, &norm.target, Some((&nn, &unit)), &norm.residual);
         if p.mean.iter().chain(&p.cov).any(|v| !v.is_finite()) {
             return Err(ModelError::NonFinite { what: "prediction" });
         }
@@ -442,15 +466,28 @@ impl HotGpModel {
     }
 }
 
+/// The unit a residual is measured in at an input: the NN head's standard deviation there
+/// (or 1 without scaling).
+fn residual_unit(scaling: ResidualScaling, logvar: f64) -> f64 {
+    match scaling {
+        ResidualScaling::NnStd => (0.5 * logvar).exp(),
+        ResidualScaling::None => 1.0,
+    }
+}
+
 /// Map a prediction in normalized residual units to raw target units (see module docs).
-fn to_raw(p: &mut Prediction, target: &Normalizer, nn: Option<&Mat<f64>>, residual: &Normalizer) {
+///
+/// `nn` is the NN mean and the per-input residual unit (see [`ResidualScaling`]), both in
+/// normalized target units.
+fn to_raw(p: &mut Prediction, target: &Normalizer, nn: Option<(&Mat<f64>, &Mat<f64>)>, residual: &Normalizer) {
     let t = p.t;
-    let scale: Vec<f64> = (0..t).map(|j| target.std[j] * residual.std[j]).collect();
+    let mut scale = vec![0.0; t];
     for i in 0..p.n {
         for j in 0..t {
-            let base = nn.map_or(0.0, |m| m[(i, j)]) + residual.mean[j];
+            let (m, u) = nn.map_or((0.0, 1.0), |(m, u)| (m[(i, j)], u[(i, j)]));
+            scale[j] = target.std[j] * u * residual.std[j];
             let v = &mut p.mean[i * t + j];
-            *v = target.mean[j] + target.std[j] * base + scale[j] * *v;
+            *v = target.mean[j] + target.std[j] * (m + u * residual.mean[j]) + scale[j] * *v;
         }
         let c = &mut p.cov[i * t * t..(i + 1) * t * t];
         for a in 0..t {
