@@ -34,6 +34,7 @@ pub mod sampling;
 pub mod snapshot;
 pub mod synthetic;
 pub mod variational;
+mod vexp;
 
 pub use error::ModelError;
 pub use prediction::Prediction;

@@ -213,61 +213,14 @@ impl pulp::WithSimd for Fill<'_> {
     }
 }
 
-/// $e^{-x}$ for $x \ge 0$, branch-free so it vectorizes: Cody–Waite reduction
-/// $-x = n\ln 2 + f$, $|f| \le \ln 2/2$, a degree-13 Taylor polynomial for $e^f$
-/// (truncation error below $2\cdot 10^{-17}$ relative), and $2^n$ built in the exponent
-/// bits. Arguments past 700 return 0 (true value below $10^{-304}$).
+/// $e^{-x}$ through the crate's vectorizable `exp` (no libm call per element).
 #[inline(always)]
-pub fn exp_neg(x: f64) -> f64 {
-    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10_f64;
-    const INV_LN2: f64 = std::f64::consts::LOG2_E;
-    let xc = x.min(700.0);
-    let n = (-xc * INV_LN2).round();
-    let f = (-xc - n * LN2_HI) - n * LN2_LO;
-    let mut p = 1.0 / 6_227_020_800.0;
-    for c in [
-        1.0 / 479_001_600.0,
-        1.0 / 39_916_800.0,
-        1.0 / 3_628_800.0,
-        1.0 / 362_880.0,
-        1.0 / 40_320.0,
-        1.0 / 5_040.0,
-        1.0 / 720.0,
-        1.0 / 120.0,
-        1.0 / 24.0,
-        1.0 / 6.0,
-        0.5,
-        1.0,
-        1.0,
-    ] {
-        p = p * f + c;
-    }
-    let scale = f64::from_bits(((n as i64 + 1023) as u64) << 52);
-    let v = p * scale;
-    if x > 700.0 {
-        0.0
-    } else {
-        v
-    }
+fn exp_neg(x: f64) -> f64 {
+    crate::vexp::exp(-x)
 }
 
 #[cfg(test)]
 mod tests {
-    #[test]
-    fn exp_neg_matches_libm_to_a_few_ulps() {
-        let mut worst = 0.0f64;
-        for i in 0..200_000 {
-            let x = i as f64 * 3.5e-3;
-            let (a, b) = (exp_neg(x), (-x).exp());
-            worst = worst.max(((a - b) / b).abs());
-        }
-        assert!(worst < 4e-16, "worst relative error {worst:e}");
-        assert_eq!(exp_neg(800.0), 0.0);
-        assert!(exp_neg(705.0) < 1e-300);
-        assert_eq!(exp_neg(0.0), 1.0);
-    }
-
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;

@@ -26,7 +26,6 @@ mod matmul;
 pub mod mlp;
 mod ops;
 mod train;
-mod vexp;
 
 pub use ensemble::{EnsembleConfig, EnsembleParams, EnsembleReport, GaussianEnsemble};
 pub use mlp::{GaussianMlp, MeanLogVar, MlpParams, MlpReport};

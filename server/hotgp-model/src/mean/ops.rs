@@ -6,7 +6,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, Par};
 
 use super::matmul::{clear_upper_registers, operand, MatMul};
-use super::vexp;
+use crate::vexp;
 
 /// The contiguous f64 values of a tensor's storage.
 fn values<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f64]> {
