@@ -105,7 +105,7 @@ impl Default for GpConfig {
             variational_update: VariationalUpdate::ClosedForm,
             lr: 1e-2,
             batch_size: 256,
-            max_epochs: 400,
+            max_epochs: 1000,
             min_epochs: 10,
             tol: 1e-3,
             window: 10,
