@@ -329,6 +329,93 @@ def tool_digest(tool: Path) -> str | None:
         return None
 
 
+def save_part(
+    out_dir: Path, task: str, part: str, key: dict[str, Any], preds: dict[str, Prediction]
+) -> None:
+    """Cache one part's predictions (npz) and fit info (json) for ``--resume``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    arrays = {
+        f"{name}__{k}": v
+        for name, p in preds.items()
+        for k, v in (("mean", p.mean), ("cov", p.cov))
+    }
+    np.savez_compressed(out_dir / f"cache_{task}_{part}.npz", **arrays)
+    info = {
+        "key": key,
+        "models": {n: {"fit_seconds": p.fit_seconds, "extra": p.extra} for n, p in preds.items()},
+    }
+    (out_dir / f"cache_{task}_{part}.json").write_text(json.dumps(info))
+
+
+def load_part(
+    out_dir: Path, task: str, part: str, key: dict[str, Any]
+) -> dict[str, Prediction] | None:
+    """A cached part whose key equals ``key``, or None."""
+    meta, arrays = out_dir / f"cache_{task}_{part}.json", out_dir / f"cache_{task}_{part}.npz"
+    if not (meta.exists() and arrays.exists()):
+        return None
+    info = json.loads(meta.read_text())
+    if info["key"] != key:
+        return None
+    with np.load(arrays) as f:
+        return {
+            n: Prediction(f[f"{n}__mean"], f[f"{n}__cov"], m["fit_seconds"], m["extra"])
+            for n, m in info["models"].items()
+        }
+
+
+def run_task(task: str, args: argparse.Namespace, gp_epochs: int, tool_sha: str | None) -> dict:
+    """Fit (or reload with ``--resume``) every model on one task and score it."""
+    data = collect.load_or_collect(task, N_TRAIN + N_TEST, args.data_seed)
+    train, test = split(data)
+    y = targets(test)
+    res: dict[str, Any] = {"models": {}}
+    preds: dict[str, Prediction] = {}
+    common = {"seed": args.seed, "data_seed": args.data_seed}
+    if not args.skip_rust:
+        key = {**common, "rust_tool_sha256": tool_sha}
+        cached = load_part(args.out_dir, task, "rust", key) if args.resume else None
+        if cached is not None:
+            print(f"[{task}] Rust model: reusing cached fit", flush=True)
+            preds.update(cached)
+        else:
+            try:
+                print(f"[{task}] fitting Rust model ...", flush=True)
+                load = os.getloadavg()[0]
+                rust, rust_head = fit_rust(train, test, args.seed, args.tool)
+                rust.extra["load_average_1min_before"] = load
+                preds["rust"], preds["rust-nn-head"] = rust, rust_head
+                save_part(
+                    args.out_dir, task, "rust", key, {"rust": rust, "rust-nn-head": rust_head}
+                )
+            except (OSError, RuntimeError, json.JSONDecodeError, KeyError) as err:
+                res["rust_error"] = str(err).splitlines()[0] if str(err) else type(err).__name__
+                print(f"[{task}] Rust model failed: {err}", flush=True)
+    key = {**common, "gp_epochs": gp_epochs, "gp_lr": args.gp_lr, "threads": args.threads}
+    cached = load_part(args.out_dir, task, "gpytorch", key) if args.resume else None
+    if cached is not None:
+        print(f"[{task}] GPyTorch model: reusing cached fit", flush=True)
+        preds.update(cached)
+    else:
+        print(f"[{task}] fitting GPyTorch model ({gp_epochs} GP epochs) ...", flush=True)
+        load = os.getloadavg()[0]
+        gp, head = fit_gpytorch(task, train, test, args.seed, gp_epochs, args.gp_lr)
+        gp.extra["load_average_1min"] = {"before": load, "after": os.getloadavg()[0]}
+        preds["gpytorch"], preds["nn-head"] = gp, head
+        save_part(args.out_dir, task, "gpytorch", key, {"gpytorch": gp, "nn-head": head})
+    for name, pred in preds.items():
+        res["models"][name] = evaluate(y, pred)
+    if "rust" in res["models"]:
+        res["pass_fail"] = pass_fail(res["models"])
+    arrays = {
+        f"{name}_{k}": v for name, p in preds.items() for k, v in (("mean", p.mean), ("cov", p.cov))
+    }
+    np.savez_compressed(args.out_dir / f"predictions_{task}.npz", y=y, **arrays)
+    summary = ", ".join(f"{k} nll {v['nll']:.3f}" for k, v in res["models"].items())
+    print(f"[{task}] done: {summary}", flush=True)
+    return res
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description="Held-out quality: Rust HOT-GP vs GPyTorch vs NN head."
@@ -348,15 +435,20 @@ def main() -> None:
     parser.add_argument(
         "--build", action="store_true", help="cargo build --release -p hotgp-tool first"
     )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse cached fits in --out-dir with the same settings (Rust: same binary hash)",
+    )
     parser.add_argument("--tool", type=Path, default=RUST_TOOL)
-    parser.add_argument("--out-dir", type=Path, default=OUT_DIR, help="where results.md/.json go")
+    parser.add_argument("--out-dir", type=Path, default=OUT_DIR, help="where results go")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     gp_epochs = QUICK_GP_EPOCHS if args.quick else gpytorch_skilled.Config.gp_epochs
     if args.build and not args.skip_rust:
         subprocess.run(["cargo", "build", "--release", "-p", "hotgp-tool"], cwd=REPO, check=True)
-
+    tool_sha = None if args.skip_rust else tool_digest(args.tool)
     results: dict[str, Any] = {
         "settings": {
             "n_train": N_TRAIN,
@@ -368,53 +460,17 @@ def main() -> None:
             "quick": args.quick,
             "torch_threads": args.threads,
             "q_lo": Q_LO,
-            "rust_tool_sha256": tool_digest(args.tool) if not args.skip_rust else None,
+            "rust_tool_sha256": tool_sha,
         },
         "tasks": {},
     }
-    for task in args.tasks:
-        data = collect.load_or_collect(task, N_TRAIN + N_TEST, args.data_seed)
-        train, test = split(data)
-        y = targets(test)
-        res: dict[str, Any] = {"models": {}}
-        preds: dict[str, Prediction] = {}
-        if not args.skip_rust:
-            try:
-                print(f"[{task}] fitting Rust model ...", flush=True)
-                res["load_average_1min_before_rust"] = os.getloadavg()[0]
-                preds["rust"], preds["rust-nn-head"] = fit_rust(train, test, args.seed, args.tool)
-                res["models"]["rust"] = evaluate(y, preds["rust"])
-                res["models"]["rust-nn-head"] = evaluate(y, preds["rust-nn-head"])
-            except (OSError, RuntimeError, json.JSONDecodeError, KeyError) as err:
-                res["rust_error"] = str(err).splitlines()[0] if str(err) else type(err).__name__
-                print(f"[{task}] Rust model failed: {err}", flush=True)
-        print(f"[{task}] fitting GPyTorch model ({gp_epochs} GP epochs) ...", flush=True)
-        load_before = os.getloadavg()[0]
-        gp, head = fit_gpytorch(task, train, test, args.seed, gp_epochs, args.gp_lr)
-        res["load_average_1min"] = {"before_gpytorch": load_before, "after": os.getloadavg()[0]}
-        preds["gpytorch"], preds["nn-head"] = gp, head
-        res["models"]["gpytorch"] = evaluate(y, gp)
-        res["models"]["nn-head"] = evaluate(y, head)
-        if "rust" in res["models"]:
-            res["pass_fail"] = pass_fail(res["models"])
-        args.out_dir.mkdir(parents=True, exist_ok=True)
-        arrays = {
-            f"{name}_{k}": v
-            for name, p in preds.items()
-            for k, v in (("mean", p.mean), ("cov", p.cov))
-        }
-        np.savez_compressed(args.out_dir / f"predictions_{task}.npz", y=y, **arrays)
-        results["tasks"][task] = res
-        print(
-            f"[{task}] done: "
-            + ", ".join(f"{k} nll {v['nll']:.3f}" for k, v in res["models"].items()),
-            flush=True,
-        )
-
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    table = markdown(results)
-    (args.out_dir / "results.md").write_text(table)
-    (args.out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    for task in args.tasks:
+        results["tasks"][task] = run_task(task, args, gp_epochs, tool_sha)
+        # Written after every task, so a crash keeps what finished.
+        table = markdown(results)
+        (args.out_dir / "results.md").write_text(table)
+        (args.out_dir / "results.json").write_text(json.dumps(results, indent=2))
     print(table)
 
 
