@@ -1,22 +1,13 @@
 //! `fit-predict`: fit the full model on transitions, predict at test inputs (JSON).
 
-use std::path::PathBuf;
-
 use hotgp_model::model::{Dims, HotGpModel, ModelConfig};
 use hotgp_model::normalize::Transitions;
 use serde::{Deserialize, Serialize};
 
 use crate::io::{blocks, from_mat, read_json, to_mat, write_json};
 
-#[derive(clap::Args)]
-pub struct Args {
-    /// Input JSON: {"train": {...}, "test": {...}, "seed": int, "config": {...}}.
-    #[arg(long)]
-    input: PathBuf,
-    /// Output JSON path.
-    #[arg(long)]
-    output: PathBuf,
-}
+/// Arguments: `--input` and `--output` JSON paths.
+pub type Args = crate::io::JsonPaths;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -1,6 +1,8 @@
 //! JSON helpers shared by the subcommands: matrices as lists of rows.
 
 use anyhow::{bail, Context};
+use std::path::PathBuf;
+
 use faer::{Mat, MatRef};
 
 /// Rows of numbers into a matrix (all rows the same length).
@@ -40,4 +42,15 @@ pub fn blocks(p: &hotgp_model::Prediction) -> (Vec<Vec<f64>>, Vec<Vec<Vec<f64>>>
         .map(|i| p.cov_of(i).chunks(t).map(|r| r.to_vec()).collect())
         .collect();
     (mean, cov)
+}
+
+/// `--input IN.json --output OUT.json`: the arguments of every JSON subcommand.
+#[derive(clap::Args)]
+pub struct JsonPaths {
+    /// Input JSON file.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Output JSON file.
+    #[arg(long)]
+    pub output: PathBuf,
 }

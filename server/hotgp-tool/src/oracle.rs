@@ -1,8 +1,6 @@
 //! `oracle`: evaluate the residual GP alone from explicit parameters (JSON), so tests can
 //! compare it with GPyTorch's LMC variational model given the same numbers.
 
-use std::path::PathBuf;
-
 use anyhow::{bail, ensure};
 use faer::Mat;
 use hotgp_model::kernel::Matern52;
@@ -13,15 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::io::{blocks, read_json, to_mat, write_json};
 
-#[derive(clap::Args)]
-pub struct Args {
-    /// Input JSON (parameters, inputs, optional targets).
-    #[arg(long)]
-    input: PathBuf,
-    /// Output JSON path.
-    #[arg(long)]
-    output: PathBuf,
-}
+/// Arguments: `--input` and `--output` JSON paths.
+pub type Args = crate::io::JsonPaths;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]

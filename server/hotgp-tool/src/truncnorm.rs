@@ -7,24 +7,14 @@
 //! `ppf` the band quantiles at `probs` (`null` for ±∞ at probability 0 or 1), `lo`/`hi` the bounds `α = Φ⁻¹(q_lo)`,
 //! `β = Φ⁻¹(q_hi)` (`null` when infinite: `q_lo = 0`, `q_hi = 1`).
 
-use std::path::PathBuf;
-
 use anyhow::Context;
 use hotgp_model::sampling::TruncStdNormal;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-/// Arguments of `truncnorm`.
-#[derive(clap::Args)]
-pub struct Args {
-    /// Input JSON file.
-    #[arg(long)]
-    input: PathBuf,
-    /// Output JSON file.
-    #[arg(long)]
-    output: PathBuf,
-}
+/// Arguments: `--input` and `--output` JSON paths.
+pub type Args = crate::io::JsonPaths;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -53,8 +43,7 @@ fn finite(x: f64) -> Option<f64> {
 
 /// Runs the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(&args.input).with_context(|| format!("reading {}", args.input.display()))?;
-    let input: Input = serde_json::from_str(&text).with_context(|| format!("parsing {}", args.input.display()))?;
+    let input: Input = crate::io::read_json(&args.input)?;
     let tn = TruncStdNormal::from_percentiles(input.q_lo, input.q_hi)?;
     let mut rng = ChaCha8Rng::seed_from_u64(input.seed);
     let samples = (0..input.n).map(|_| tn.sample(&mut rng)).collect();
