@@ -5,9 +5,9 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo test test-rust test-python lint bench quality clean
+.PHONY: setup build demo test test-rust test-python lint bench bench-service quality clean
 
-$(STAMP): requirements-dev.txt
+$(STAMP): requirements-dev.txt clients/pyproject.toml
 	python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements-dev.txt
@@ -26,14 +26,15 @@ demo: setup
 lint: $(STAMP)
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
-	$(PY) -m ruff check tests bench
-	$(PY) -m ruff format --check tests bench
+	$(PY) -m ruff check tests bench clients
+	$(PY) -m ruff format --check tests bench clients
 
 test-rust:
 	$(CARGO) test --release --workspace
 
 test-python: setup
-	HOTGP_TOOL=$(CURDIR)/target/release/hotgp-tool $(PY) -m pytest -q tests
+	HOTGP_TOOL=$(CURDIR)/target/release/hotgp-tool HOTGPD=$(CURDIR)/target/release/hotgpd \
+		$(PY) -m pytest -q tests
 
 test: setup lint test-rust test-python
 
@@ -43,6 +44,12 @@ bench: setup
 	./target/release/hotgp-tool bench --out runs/bench_rust.json
 	$(PY) bench/gpytorch_bench.py --out runs/bench_gpytorch.json
 	$(PY) bench/report.py runs/bench_rust.json runs/bench_gpytorch.json
+
+# hotgpd over Zenoh vs the same rollout in-process (HalfCheetah sizes), as a ratio; p50/p99
+# latency and the time a training loop sees for 100k rollouts per refit.
+bench-service: setup
+	mkdir -p runs
+	$(PY) bench/service_bench.py --hotgpd $(CURDIR)/target/release/hotgpd --out runs/bench_service.json
 
 # Model quality on Reacher-v5 and HalfCheetah-v5 vs a skilled GPyTorch user.
 quality: setup

@@ -88,3 +88,39 @@ def run_hotgp_tool(hotgp_tool: Path) -> Callable[..., Any]:
         return json.loads(out.read_text())
 
     return run
+
+
+# ---- hotgpd (the model server) ------------------------------------------------------------
+# The service tests (tests/test_service_*.py) spawn hotgpd on a free loopback port with a
+# temporary data dir. The binary is $HOTGPD or target/release/hotgpd; a missing binary
+# fails the test (never skips) and says to run `make setup`. hotgp is imported lazily so
+# the other tests do not need the client package.
+
+
+@pytest.fixture
+def hotgpd_factory(tmp_path: Path) -> Iterator[Callable[..., Any]]:
+    """``start(**kwargs) -> Hotgpd``, started and serving; every one is stopped at teardown.
+
+    ``data_dir`` defaults to ``tmp_path / "data"`` (shared by restarts in one test).
+    """
+    from hotgp.server import Hotgpd
+    from service_helpers import hotgpd_binary
+
+    binary = hotgpd_binary()
+    started: list[Any] = []
+
+    def start(**kwargs: Any) -> Any:
+        kwargs.setdefault("data_dir", tmp_path / "data")
+        server = Hotgpd(binary, **kwargs)
+        started.append(server)
+        return server.start()
+
+    yield start
+    for server in reversed(started):
+        server.cleanup()
+
+
+@pytest.fixture
+def hotgpd(hotgpd_factory: Callable[..., Any]) -> Any:
+    """A started hotgpd with a temporary data dir."""
+    return hotgpd_factory()

@@ -1,0 +1,557 @@
+"""``Client``: one named model on a hotgpd server, reached over Zenoh; numpy in and out.
+
+Every call is one Zenoh query on ``<key_prefix>/<model>/<operation>`` carrying a protobuf
+request from ``proto/hotgp.proto`` and answered by exactly one protobuf response. Inputs
+are checked locally where that is cheap (shapes, dtypes, finiteness, rule parameters), so
+most mistakes raise ``ValueError`` before anything is sent; the server checks everything
+again and answers bad input with a typed error, raised here as :class:`HotGpError`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self, TypeVar
+
+import numpy as np
+import zenoh
+from google.protobuf.message import DecodeError, Message
+from numpy.typing import ArrayLike, NDArray
+
+from hotgp._arrays import as_f64, decode, encode
+from hotgp._proto import hotgp_pb2 as pb
+from hotgp.errors import HotGpError, NoServerError, ServerReplyError
+from hotgp.rules import RULES, Rule, make_rule
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where hotgpd listens unless told otherwise."""
+
+MODEL_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+"""A model name is one key-expression chunk (the server enforces the same pattern)."""
+
+OPERATIONS: dict[str, type[Message]] = {
+    "create": pb.CreateResponse,
+    "transitions": pb.TransitionsResponse,
+    "fit": pb.FitResponse,
+    "rollout": pb.RolloutResponse,
+    "status": pb.StatusResponse,
+}
+"""Each operation (the last key chunk) with the response message it is answered by."""
+
+FloatArray = NDArray[np.float64]
+R = TypeVar("R", bound=Message)
+
+
+# ---- results ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PushResult:
+    """The ack of one transitions batch: every row of it is committed on the server."""
+
+    accepted: int
+    """Rows in this batch."""
+    num_transitions: int
+    """Transitions stored for the model after this batch."""
+    created: bool
+    """This batch created the model (default config, dims from the shapes)."""
+    version: int
+    """The model version at the time of the ack."""
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """Losses per stage, a hyperparameter summary and timings of one fit."""
+
+    version: int
+    num_transitions: int
+    num_train: int
+    num_val: int
+    seconds_mean: float
+    seconds_gp: float
+    seconds: float
+    mean_train_loss: FloatArray
+    """NN stage: training NLL per epoch (normalized units)."""
+    mean_val_mse: FloatArray
+    """NN stage: validation MSE per epoch."""
+    mean_best_epoch: int
+    gp_elbo: FloatArray
+    """GP stage: ELBO per data point, per epoch."""
+    gp_converged: bool
+    noise_std: FloatArray
+    kernel_scale: FloatArray
+    mean_lengthscale: FloatArray
+    jitter: float
+    seconds_queued: float
+    """Seconds from the request until the fit started (waiting for a running fit)."""
+    raw: dict[str, Any] = field(repr=False)
+    """The full report (``report_json``) as a dict; empty when the server sent none."""
+
+    @classmethod
+    def from_proto(cls, msg: pb.FitReport) -> FitReport:
+        """Convert the ``hotgp.v1.FitReport`` message."""
+        try:
+            raw = json.loads(msg.report_json) if msg.report_json else {}
+        except json.JSONDecodeError as exc:
+            raise ServerReplyError(f"report_json is not JSON: {exc}") from exc
+        return cls(
+            version=msg.version,
+            num_transitions=msg.num_transitions,
+            num_train=msg.num_train,
+            num_val=msg.num_val,
+            seconds_mean=msg.seconds_mean,
+            seconds_gp=msg.seconds_gp,
+            seconds=msg.seconds,
+            mean_train_loss=np.array(msg.mean_train_loss, dtype=np.float64),
+            mean_val_mse=np.array(msg.mean_val_mse, dtype=np.float64),
+            mean_best_epoch=msg.mean_best_epoch,
+            gp_elbo=np.array(msg.gp_elbo, dtype=np.float64),
+            gp_converged=msg.gp_converged,
+            noise_std=np.array(msg.noise_std, dtype=np.float64),
+            kernel_scale=np.array(msg.kernel_scale, dtype=np.float64),
+            mean_lengthscale=np.array(msg.mean_lengthscale, dtype=np.float64),
+            jitter=msg.jitter,
+            seconds_queued=msg.seconds_queued,
+            raw=raw,
+        )
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One imagined step per input row, and the model version that produced it."""
+
+    next_states: FloatArray
+    """n x d."""
+    rewards: FloatArray
+    """n."""
+    version: int
+    mean: FloatArray | None = None
+    """n x T predictive mean of y = [s' - s, r] (raw units), if asked for."""
+    cov: FloatArray | None = None
+    """n x T x T predictive covariance of y, if asked for."""
+
+
+@dataclass(frozen=True)
+class Status:
+    """What the server knows about one model."""
+
+    model: str
+    state_dim: int
+    action_dim: int
+    num_transitions: int
+    version: int
+    """0 before the first fit."""
+    fitting: bool
+    """A fit is running now."""
+    last_fit: FitReport | None
+    config: dict[str, Any]
+    """The resolved model configuration (every default filled in)."""
+    default_rule: Rule | None
+    created: bool | None = None
+    """Set by :meth:`Client.create` only: False when an identical model already existed."""
+
+    @classmethod
+    def from_proto(cls, msg: pb.ModelStatus, created: bool | None = None) -> Status:
+        """Convert the ``hotgp.v1.ModelStatus`` message."""
+        try:
+            config = json.loads(msg.config_json) if msg.config_json else {}
+        except json.JSONDecodeError as exc:
+            raise ServerReplyError(f"config_json is not JSON: {exc}") from exc
+        return cls(
+            model=msg.model,
+            state_dim=msg.state_dim,
+            action_dim=msg.action_dim,
+            num_transitions=msg.num_transitions,
+            version=msg.version,
+            fitting=msg.fitting,
+            last_fit=FitReport.from_proto(msg.last_fit) if msg.HasField("last_fit") else None,
+            config=config,
+            default_rule=Rule.from_proto(msg.default_rule),
+            created=created,
+        )
+
+
+# ---- the client ---------------------------------------------------------------------------
+
+
+def client_config(endpoint: str, zenoh_config: str | Path | None = None) -> zenoh.Config:
+    """The Zenoh session config of a worker.
+
+    Without a file: client mode connected to ``endpoint`` only, multicast and gossip
+    scouting off, listening on nothing. A ``zenoh_config`` file replaces all of that
+    (router setups, TLS, authentication come from Zenoh's own config format).
+    """
+    if zenoh_config is not None:
+        return zenoh.Config.from_file(str(zenoh_config))
+    conf = zenoh.Config()
+    # insert_json5 takes JSON5 literals: strings need their quotes.
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf
+
+
+class Client:
+    """A worker's handle on model ``model`` of a hotgpd server.
+
+    Args:
+        model: the model name, one key chunk (``[A-Za-z0-9_.-]+``).
+        endpoint: the server's Zenoh locator (default ``tcp/127.0.0.1:7447``).
+        zenoh_config: a Zenoh config file used instead of the built-in client config.
+        timeout: seconds to wait for the reply of every call but ``fit``.
+        fit_timeout: seconds to wait for a fit's reply (it comes when the fit is done).
+        key_prefix: the first key chunk(s) the server serves under.
+
+    Raises :class:`NoServerError` when the session cannot connect. Thread-safe: one client
+    may serve several threads (each call is an independent query).
+    """
+
+    def __init__(
+        self,
+        model: str,
+        *,
+        endpoint: str = DEFAULT_ENDPOINT,
+        zenoh_config: str | Path | None = None,
+        timeout: float = 10.0,
+        fit_timeout: float = 3600.0,
+        key_prefix: str = "hotgp",
+    ) -> None:
+        if not MODEL_NAME.match(model):
+            raise ValueError(f"model name {model!r} is not one key chunk [A-Za-z0-9_.-]+")
+        if timeout <= 0 or fit_timeout <= 0:
+            raise ValueError("timeouts must be positive")
+        self.model = model
+        self.endpoint = endpoint
+        self.timeout = float(timeout)
+        self.fit_timeout = float(fit_timeout)
+        self.key_prefix = key_prefix.strip("/")
+        self._where = str(zenoh_config) if zenoh_config is not None else endpoint
+        self._dims: tuple[int, int] | None = None
+        self._lock = threading.Lock()
+        try:
+            self._session = zenoh.open(client_config(endpoint, zenoh_config))
+        except zenoh.ZError as exc:
+            raise NoServerError(f"cannot connect to {self._where}: {exc}") from exc
+
+    # -- plumbing ---------------------------------------------------------------------------
+
+    def key(self, operation: str) -> str:
+        """The key expression of ``operation`` for this model."""
+        return f"{self.key_prefix}/{self.model}/{operation}"
+
+    def query_raw(self, operation: str, payload: bytes, timeout: float | None = None) -> bytes:
+        """Send ``payload`` as is to ``operation``; return the first reply's bytes.
+
+        For tests and tools that must send what the typed methods refuse to build.
+        Raises NoServerError (no reply) or ServerReplyError (a Zenoh error reply).
+        """
+        key = self.key(operation)
+        wait = self.timeout if timeout is None else float(timeout)
+        started = time.monotonic()
+        try:
+            replies = self._session.get(key, payload=payload, timeout=wait)
+            reply = replies.recv()
+        except zenoh.ZError as exc:
+            elapsed = time.monotonic() - started
+            why = (
+                f"nothing answered within the {wait:g} s timeout"
+                if elapsed >= 0.95 * wait
+                else f"no queryable answered (the query ended after {elapsed:.3f} s)"
+            )
+            raise NoServerError(f"no reply to {key} via {self._where}: {why} [{exc}]") from exc
+        if reply.err is not None:
+            raw = reply.err.payload.to_bytes()
+            elapsed = time.monotonic() - started
+            if raw == b"Timeout" and elapsed >= 0.9 * wait:
+                # Zenoh ends a query that outlives its timeout with this local error reply.
+                raise NoServerError(
+                    f"no reply to {key} via {self._where}: nothing answered within the "
+                    f"{wait:g} s timeout"
+                )
+            text = raw.decode("utf-8", errors="replace")
+            raise ServerReplyError(f"{key} answered with a Zenoh error reply: {text!r}")
+        ok = reply.ok
+        if ok is None:
+            raise ServerReplyError(f"{key} answered with neither a sample nor an error")
+        return ok.payload.to_bytes()
+
+    def call(
+        self, operation: str, request: Message, timeout: float | None = None
+    ) -> tuple[Any, int]:
+        """Send ``request`` to ``operation``; return the response's ``ok`` part and version.
+
+        Raises :class:`HotGpError` with the server's code for an error response.
+        """
+        response_type = OPERATIONS[operation]
+        data = self.query_raw(operation, request.SerializeToString(), timeout)
+        return self.parse_response(operation, data, response_type)
+
+    def parse_response(
+        self, operation: str, data: bytes, response_type: type[R]
+    ) -> tuple[Any, int]:
+        """Decode a response: its ``ok`` part and version, or raise its error as HotGpError."""
+        response = response_type()
+        try:
+            response.ParseFromString(data)
+        except DecodeError as exc:
+            raise ServerReplyError(
+                f"{self.key(operation)}: reply is not a {response_type.__name__} ({exc})"
+            ) from exc
+        which = response.WhichOneof("result")
+        if which == "error":
+            err = response.error
+            try:
+                code = pb.ErrorCode.Name(err.code)
+            except ValueError:
+                code = f"UNKNOWN_CODE_{err.code}"
+            raise HotGpError(code, err.message, response.version)
+        if which != "ok":
+            raise ServerReplyError(f"{self.key(operation)}: reply has neither ok nor error")
+        return response.ok, response.version
+
+    def _check_batch(
+        self, arrays: dict[str, ArrayLike], columns: dict[str, int | None]
+    ) -> dict[str, FloatArray]:
+        """Float64 n x k arrays with one shared n >= 1, all finite; ValueError otherwise.
+
+        ``columns`` maps each name to its expected width (None: any width, fixed on first
+        use by the model's dims) — a width of 0 means a 1-D array of n values.
+        """
+        out: dict[str, FloatArray] = {}
+        n: int | None = None
+        for name, x in arrays.items():
+            arr = as_f64(x, name)
+            width = columns[name]
+            if width == 0:
+                if arr.ndim == 2 and arr.shape[1] == 1:
+                    arr = arr[:, 0]
+                if arr.ndim != 1:
+                    raise ValueError(f"{name}: expected shape (n,), got {arr.shape}")
+            else:
+                if arr.ndim != 2:
+                    raise ValueError(f"{name}: expected a 2-D array (n x k), got {arr.shape}")
+                if width is not None and arr.shape[1] != width:
+                    raise ValueError(f"{name}: expected {width} columns, got {arr.shape[1]}")
+            if n is None:
+                n = arr.shape[0]
+            elif arr.shape[0] != n:
+                raise ValueError(f"{name}: {arr.shape[0]} rows, but the other arrays have {n}")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name}: contains NaN or infinity")
+            out[name] = arr
+        if n == 0:
+            raise ValueError("empty batch (0 rows)")
+        return out
+
+    def _dims_known(self) -> tuple[int | None, int | None]:
+        return self._dims if self._dims is not None else (None, None)
+
+    # -- operations -------------------------------------------------------------------------
+
+    def create(
+        self,
+        state_dim: int,
+        action_dim: int,
+        config: dict[str, Any] | None = None,
+        default_rule: str | None = None,
+        **rule_params: Any,
+    ) -> Status:
+        """Create the model (idempotent for identical dims and config).
+
+        ``config`` is the model configuration (``hotgp_model::ModelConfig`` as a dict,
+        unknown keys rejected by the server); ``default_rule`` and ``rule_params`` set the
+        rule used by rollouts that name none (server default: hot_gp, q_lo 0.5, q_hi 1).
+        """
+        if state_dim < 1 or action_dim < 0:
+            raise ValueError(
+                f"state_dim >= 1 and action_dim >= 0 needed, got {state_dim}, {action_dim}"
+            )
+        request = pb.CreateRequest(
+            state_dim=int(state_dim),
+            action_dim=int(action_dim),
+            config_json=json.dumps(config) if config else "",
+        )
+        if default_rule is not None:
+            request.default_rule.CopyFrom(make_rule(default_rule, **rule_params).to_proto())
+        elif rule_params:
+            raise ValueError("rule parameters given without default_rule")
+        ok, _ = self.call("create", request)
+        assert isinstance(ok, pb.CreateResult)
+        self._dims = (ok.status.state_dim, ok.status.action_dim)
+        return Status.from_proto(ok.status, created=ok.created)
+
+    def push_transitions(
+        self,
+        states: ArrayLike,
+        actions: ArrayLike,
+        next_states: ArrayLike,
+        rewards: ArrayLike,
+    ) -> PushResult:
+        """Store a batch of real transitions; returns once the server committed them.
+
+        Shapes: states and next_states n x d, actions n x m, rewards n (or n x 1). The
+        first batch for an unknown model creates it with the default config.
+        """
+        d, m = self._dims_known()
+        arrays = self._check_batch(
+            {"states": states, "actions": actions, "next_states": next_states, "rewards": rewards},
+            {"states": d, "actions": m, "next_states": d, "rewards": 0},
+        )
+        if arrays["states"].shape[1] != arrays["next_states"].shape[1]:
+            raise ValueError(
+                f"states have {arrays['states'].shape[1]} columns, next_states "
+                f"{arrays['next_states'].shape[1]}"
+            )
+        request = pb.TransitionsRequest(**{k: encode(v) for k, v in arrays.items()})
+        ok, version = self.call("transitions", request)
+        assert isinstance(ok, pb.TransitionsResult)
+        return PushResult(ok.accepted, ok.num_transitions, ok.created, version)
+
+    def fit(self, from_scratch: bool = False, timeout: float | None = None) -> FitReport:
+        """Refit on every stored transition; returns the report once the new model serves.
+
+        A request while a fit runs is answered by the next fit. ``from_scratch``
+        reinitializes every weight instead of warm-starting. ``timeout`` defaults to
+        ``fit_timeout``.
+        """
+        wait = self.fit_timeout if timeout is None else timeout
+        ok, _ = self.call("fit", pb.FitRequest(from_scratch=bool(from_scratch)), wait)
+        assert isinstance(ok, pb.FitReport)
+        return FitReport.from_proto(ok)
+
+    def rollout(
+        self,
+        states: ArrayLike,
+        actions: ArrayLike,
+        rule: str | None = None,
+        *,
+        q_lo: float | None = None,
+        q_hi: float | None = None,
+        sample_state: bool | None = None,
+        reward_scale: str | None = None,
+        beta: float | None = None,
+        num_samples: int | None = None,
+        clip: float | None = None,
+        eta: ArrayLike | None = None,
+        seed: int = 0,
+        return_prediction: bool = False,
+    ) -> Rollout:
+        """One imagined step from each (state, action) row under ``rule``.
+
+        ``rule`` is one of ``hotgp.rules.RULES`` (None: the model's default rule, and
+        then no rule parameters may be given); unset parameters take the defaults listed
+        there. ``eta`` (n x d, entries in [-1, 1]) is the hallucination input of
+        ``hucrl``. Same seed and model version, same result. ``return_prediction`` also
+        returns the predictive mean (n x T) and covariance (n x T x T), T = d + 1.
+        """
+        params = {
+            "q_lo": q_lo,
+            "q_hi": q_hi,
+            "sample_state": sample_state,
+            "reward_scale": reward_scale,
+            "beta": beta,
+            "num_samples": num_samples,
+            "clip": clip,
+        }
+        given = sorted(k for k, v in params.items() if v is not None)
+        chosen: Rule | None = None
+        if rule is None:
+            if given:
+                raise ValueError(f"rule parameters {', '.join(given)} need a rule name")
+        else:
+            chosen = make_rule(rule, **params)
+        if eta is not None and rule is not None and rule != "hucrl":
+            raise ValueError(f"eta belongs to rule 'hucrl', not {rule!r}")
+        if rule == "hucrl" and eta is None:
+            raise ValueError("rule 'hucrl' needs eta (n x d, entries in [-1, 1])")
+        if not (0 <= int(seed) < 2**64):
+            raise ValueError(f"seed must be in [0, 2^64), got {seed}")
+        d, m = self._dims_known()
+        batch: dict[str, ArrayLike] = {"states": states, "actions": actions}
+        widths: dict[str, int | None] = {"states": d, "actions": m}
+        if eta is not None:
+            batch["eta"] = eta
+            widths["eta"] = d
+        arrays = self._check_batch(batch, widths)
+        if "eta" in arrays:
+            if arrays["eta"].shape != arrays["states"].shape:
+                raise ValueError(
+                    f"eta: shape {arrays['eta'].shape} must equal the states' "
+                    f"{arrays['states'].shape}"
+                )
+            if np.any(np.abs(arrays["eta"]) > 1.0):
+                raise ValueError("eta: entries must lie in [-1, 1]")
+        request = pb.RolloutRequest(
+            states=encode(arrays["states"]),
+            actions=encode(arrays["actions"]),
+            seed=int(seed),
+            return_prediction=bool(return_prediction),
+        )
+        if chosen is not None:
+            request.rule.CopyFrom(chosen.to_proto())
+        if "eta" in arrays:
+            request.eta.CopyFrom(encode(arrays["eta"]))
+        ok, version = self.call("rollout", request)
+        assert isinstance(ok, pb.RolloutResult)
+        n, state_dim = arrays["states"].shape
+        try:
+            result = Rollout(
+                next_states=decode(ok.next_states, "next_states"),
+                rewards=decode(ok.rewards, "rewards"),
+                version=version,
+                mean=decode(ok.mean, "mean") if ok.HasField("mean") else None,
+                cov=decode(ok.cov, "cov") if ok.HasField("cov") else None,
+            )
+        except ValueError as exc:
+            raise ServerReplyError(f"{self.key('rollout')}: {exc}") from exc
+        t = state_dim + 1
+        expected = {"next_states": (n, state_dim), "rewards": (n,)}
+        if return_prediction:
+            expected.update(mean=(n, t), cov=(n, t, t))
+        for name, shape in expected.items():
+            got = getattr(result, name)
+            if got is None or got.shape != shape:
+                raise ServerReplyError(
+                    f"{self.key('rollout')}: {name} has shape "
+                    f"{None if got is None else got.shape}, expected {shape}"
+                )
+        return result
+
+    def status(self) -> Status:
+        """Dims, counts, version, last fit report and config of the model."""
+        ok, _ = self.call("status", pb.StatusRequest())
+        assert isinstance(ok, pb.ModelStatus)
+        self._dims = (ok.state_dim, ok.action_dim)
+        return Status.from_proto(ok)
+
+    # -- lifetime ---------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Close the Zenoh session (idempotent)."""
+        with self._lock:
+            if not self._session.is_closed():
+                self._session.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Client(model={self.model!r}, endpoint={self._where!r})"
+
+
+__all__ = ["RULES", "Client", "FitReport", "PushResult", "Rollout", "Status", "client_config"]
