@@ -1,0 +1,342 @@
+"""``hotgp``: train one run, compare methods × seeds, or run the short demo.
+
+    hotgp train --task sparse-reacher --method hot-gp --steps 20000 --seed 0
+    hotgp compare --task sparse-reacher --methods hot-gp sac --seeds 0 1 2 --steps 5000
+    hotgp demo
+
+Without ``--endpoint`` (or ``--zenoh-config``) the command starts its own hotgpd on a free
+loopback port with its data directory inside the run directory, and stops it at the end,
+also on Ctrl-C. Any config field can be set with ``--set key=value`` (see
+``hotgp.config.TrainConfig``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+import typing
+import uuid
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, nullcontext
+from pathlib import Path
+from typing import Any
+
+from hotgp.config import METHODS, TASK_HYPERPARAMS, TrainConfig, resolve
+
+DEMO: dict[str, Any] = {
+    # A short budget that finishes well inside 15 minutes on 2 cores (measured: see README).
+    "task": "sparse-reacher",
+    "method": "hot-gp",
+    "overrides": {
+        "total_steps": 3000,
+        "initial_exploration_steps": 1000,
+        "refit_every": 250,
+        "rollouts_per_refit": 25_000,
+        "sac_updates_per_step": 10,
+        "eval_interval_steps": 500,
+        "eval_episodes": 5,
+    },
+}
+
+
+class CliError(Exception):
+    """A user mistake: printed without a traceback, exit status 2."""
+
+
+def _field_types() -> dict[str, Any]:
+    return typing.get_type_hints(TrainConfig)
+
+
+def parse_sets(items: Sequence[str]) -> dict[str, Any]:
+    """``key=value`` pairs typed by the ``TrainConfig`` field they set."""
+    types = _field_types()
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise CliError(f"--set expects key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        key = key.strip().replace("-", "_")
+        if key not in types:
+            raise CliError(f"unknown config key {key!r}; valid keys: {sorted(types)}")
+        out[key] = _coerce(raw.strip(), types[key], key)
+    return out
+
+
+def _coerce(raw: str, tp: Any, key: str) -> Any:
+    args = typing.get_args(tp)
+    if raw.lower() in ("none", "null") and type(None) in args:
+        return None
+    base = [a for a in args if a is not type(None)] or [tp]
+    for candidate in base:
+        if typing.get_origin(candidate) is typing.Literal:
+            if raw in typing.get_args(candidate):
+                return raw
+            continue
+        try:
+            if candidate is bool:
+                if raw.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if raw.lower() in ("0", "false", "no", "off"):
+                    return False
+                continue
+            if candidate is int:
+                return int(raw.replace("_", ""))
+            if candidate is float:
+                return float(raw)
+            if candidate is str:
+                return raw
+        except ValueError:
+            continue
+    raise CliError(f"--set {key}={raw!r}: not a valid {tp}")
+
+
+def _config(
+    task: str, method: str, steps: int | None, seed: int, sets: dict[str, Any]
+) -> TrainConfig:
+    overrides = dict(sets)
+    if steps is not None:
+        overrides["total_steps"] = steps
+    try:
+        return resolve(task, method, seed=seed, **overrides)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+
+
+def _model_name(cfg: TrainConfig) -> str:
+    name = f"{cfg.task}.{cfg.method}.s{cfg.seed}.{uuid.uuid4().hex[:8]}"
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
+@contextmanager
+def _server(
+    args: argparse.Namespace, run_dir: Path, needed: bool = True
+) -> Iterator[tuple[str | None, str | None]]:
+    """(endpoint, zenoh_config) of the server to use, starting one if none was given."""
+    if args.endpoint or args.zenoh_config or not needed:
+        yield args.endpoint, args.zenoh_config
+        return
+    from hotgp.server import Hotgpd
+
+    with Hotgpd(args.hotgpd, data_dir=run_dir / "hotgpd-data") as server:
+        print(f"hotgpd started on {server.endpoint} (data: {server.data_dir})", file=sys.stderr)
+        yield server.endpoint, None
+
+
+def _client(cfg: TrainConfig, endpoint: str | None, zenoh_config: str | None) -> Any:
+    if cfg.model_kind is None:
+        return nullcontext(None)
+    from hotgp.client import DEFAULT_ENDPOINT, Client
+
+    return Client(
+        _model_name(cfg),
+        endpoint=endpoint or DEFAULT_ENDPOINT,
+        zenoh_config=zenoh_config,
+        timeout=120.0,
+    )
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from hotgp.train import RunOptions, train
+
+    cfg = _config(args.task, args.method, args.steps, args.seed, parse_sets(args.set))
+    run_dir = Path(
+        args.run_dir
+        or f"runs/{cfg.task}/{cfg.method}/seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    )
+    opts = RunOptions(
+        run_dir=run_dir,
+        async_model=not args.sync_model,
+        torch_threads=args.torch_threads,
+        progress=not args.no_progress,
+    )
+    needed = cfg.model_kind is not None
+    with (
+        _server(args, run_dir, needed) as (endpoint, zconf),
+        _client(cfg, endpoint, zconf) as client,
+    ):
+        result = train(cfg, opts, client)
+    print(
+        f"{cfg.method} on {cfg.task}, seed {cfg.seed}: final return {result.final_return:.3f} "
+        f"(best {result.best_return:.3f}, success {result.final_success:.0%}) after "
+        f"{result.real_steps} steps in {result.wall_seconds:.0f} s "
+        f"({1e3 * result.seconds_per_real_step:.1f} ms/step), model v{result.model_version}; "
+        f"plot: {run_dir / 'learning_curve.png'}"
+    )
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    args.task, args.method = DEMO["task"], DEMO["method"]
+    args.set = [f"{k}={v}" for k, v in DEMO["overrides"].items()] + list(args.set)
+    args.steps = None
+    args.run_dir = args.run_dir or "runs/demo"
+    return cmd_train(args)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from hotgp.plots import plot_compare
+
+    sets = parse_sets(args.set)
+    # Fail before starting anything.
+    cfgs = [_config(args.task, method, args.steps, 0, sets) for method in args.methods]
+    needed = any(c.model_kind is not None for c in cfgs)
+    base = Path(args.run_dir or f"runs/compare/{args.task}-{time.strftime('%Y%m%d-%H%M%S')}")
+    base.mkdir(parents=True, exist_ok=True)
+    jobs = [(m, s) for m in args.methods for s in args.seeds]
+    with _server(args, base, needed) as (endpoint, zconf):
+        procs: dict[tuple[str, int], subprocess.Popen[bytes]] = {}
+        queue = list(jobs)
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(jobs), desc=f"compare {args.task}", unit="run")
+        failed: list[str] = []
+        try:
+            while queue or procs:
+                while queue and len(procs) < args.jobs:
+                    method, seed = queue.pop(0)
+                    cmd = [
+                        sys.executable,
+                        "-m",
+                        "hotgp",
+                        "train",
+                        "--task",
+                        args.task,
+                        "--method",
+                        method,
+                        "--seed",
+                        str(seed),
+                        "--no-progress",
+                        "--run-dir",
+                        str(base / method / f"seed{seed}"),
+                        "--torch-threads",
+                        str(args.torch_threads),
+                    ]
+                    if args.steps is not None:
+                        cmd += ["--steps", str(args.steps)]
+                    if endpoint:
+                        cmd += ["--endpoint", endpoint]
+                    if zconf:
+                        cmd += ["--zenoh-config", zconf]
+                    for item in args.set:
+                        cmd += ["--set", item]
+                    log = (base / f"{method}-seed{seed}.log").open("wb")
+                    procs[(method, seed)] = subprocess.Popen(
+                        cmd, stdout=log, stderr=subprocess.STDOUT
+                    )
+                for key, proc in list(procs.items()):
+                    if proc.poll() is not None:
+                        del procs[key]
+                        bar.update(1)
+                        if proc.returncode != 0:
+                            failed.append(f"{key[0]} seed {key[1]} (exit {proc.returncode})")
+                time.sleep(0.5)
+        finally:
+            for proc in procs.values():
+                proc.terminate()
+            bar.close()
+    curves: dict[str, list[list[dict[str, Any]]]] = {}
+    for method, seed in jobs:
+        path = base / method / f"seed{seed}" / "metrics.csv"
+        if path.exists():
+            with path.open() as f:
+                rows = [
+                    {"step": int(r["step"]), "eval_return": float(r["eval_return"])}
+                    for r in csv.DictReader(f)
+                ]
+            curves.setdefault(method, []).append(rows)
+    summary = plot_compare(curves, base / "learning_curves.png", f"{args.task}: methods × seeds")
+    (base / "summary.json").write_text(json.dumps(summary, indent=2))
+    for method, s in summary.items():
+        print(f"{method:22s} final return {s['final_mean']:.3f} ± {s['final_ci95']:.3f} (95% CI)")
+    print(f"plot: {base / 'learning_curves.png'}")
+    if failed:
+        print("failed runs: " + ", ".join(failed) + f" (logs in {base})", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--endpoint", help="hotgpd's Zenoh locator (default: start one here)")
+    p.add_argument("--zenoh-config", help="Zenoh config file for the client (router setups)")
+    p.add_argument("--hotgpd", help="hotgpd binary to start (default: $HOTGPD or target/release)")
+    p.add_argument("--run-dir", help="output directory of the run")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field (repeatable)",
+    )
+    p.add_argument("--torch-threads", type=int, default=1)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hotgp", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    tasks_help = ", ".join(sorted(TASK_HYPERPARAMS))
+    methods_help = ", ".join(sorted(METHODS))
+
+    p = sub.add_parser("train", help="train one method on one task")
+    p.add_argument("--task", required=True, help=tasks_help)
+    p.add_argument("--method", required=True, help=methods_help)
+    p.add_argument("--steps", type=int, help="real steps after the initial exploration")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--sync-model",
+        action="store_true",
+        help="wait for each refit (the reference's order) instead of overlapping it",
+    )
+    p.add_argument("--no-progress", action="store_true")
+    _common(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("compare", help="methods × seeds in parallel, one shared hotgpd")
+    p.add_argument("--task", required=True, help=tasks_help)
+    p.add_argument("--methods", nargs="+", required=True, help=methods_help)
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--steps", type=int)
+    p.add_argument(
+        "--jobs", type=int, default=max(1, (os.cpu_count() or 2) // 2), help="runs at a time"
+    )
+    _common(p)
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("demo", help="the README's main job: short HOT-GP run on sparse Reacher")
+    p.add_argument("--sync-model", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    _common(p)
+    p.set_defaults(func=cmd_demo, seed=0)
+
+    p = sub.add_parser("list", help="tasks, methods and config keys")
+    p.set_defaults(func=cmd_list)
+    return parser
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    print("tasks:   " + ", ".join(sorted(TASK_HYPERPARAMS)))
+    print("methods: " + ", ".join(sorted(METHODS)))
+    print("config:  " + ", ".join(f.name for f in dataclasses.fields(TrainConfig)))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except CliError as exc:
+        print(f"hotgp: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hotgp: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
