@@ -311,9 +311,6 @@ def resolve(task: str, method: str, **overrides: Any) -> TrainConfig:
         raise ValueError(f"unknown task {task!r}; valid tasks: {sorted(TASK_HYPERPARAMS)}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods: {sorted(METHODS)}")
-    for reserved in ("task", "method"):
-        if reserved in overrides:
-            raise ValueError(f"pass {reserved!r} positionally, not as an override")
     _check_keys(overrides, "overrides")
 
     spec = METHODS[method]
