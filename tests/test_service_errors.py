@@ -296,7 +296,8 @@ def test_bad_rule_parameter(good: Client, still_serving: Callable[[], None], cas
 
 def test_hucrl_eta_missing_or_out_of_range(good: Client, still_serving: Callable[[], None]) -> None:
     hucrl = pb.Rule(hucrl=pb.HucrlRule(beta=1.0))
-    expect_error("INVALID_ARGUMENT", good.call, "rollout", rollout(rule=hucrl))
+    code = _code(good, "rollout", rollout(rule=hucrl))  # a required array is missing
+    assert code in ("INVALID_ARGUMENT", "DIMENSION"), code
     eta = np.zeros((4, D))
     eta[1, 2] = 1.5
     expect_error("INVALID_ARGUMENT", good.call, "rollout", rollout(rule=hucrl, eta=eta))

@@ -105,6 +105,7 @@ def test_a_fit_requested_during_a_fit_is_answered_by_the_next_fit(hotgpd: Hotgpd
         while not client.status().fitting:
             assert time.monotonic() < deadline and first_thread.is_alive()
             time.sleep(0.01)
+        time.sleep(0.3)  # let the running fit take its copy of the data first
         client.push_transitions(*synthetic(200, seed=4))  # stored while the fit runs
         second_thread, second = fit_in_thread(hotgpd, "queued")
         first_thread.join(120.0)

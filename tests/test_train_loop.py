@@ -1,0 +1,124 @@
+"""The training loop on a tiny budget against a real hotgpd, and the CLI's errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hotgp import Client
+from hotgp.config import resolve
+from hotgp.train import RunOptions, train
+
+# A model that fits in a second or two (ModelConfig field names).
+SMALL_MODEL: dict[str, Any] = {
+    "mlp": {"hidden": 32, "layers": 2, "max_epochs": 30},
+    "gp": {"num_inducing": 16, "max_epochs": 30, "min_epochs": 5, "noise_rank": 1},
+    "gp_subsample": 200,
+}
+
+TINY: dict[str, Any] = {
+    "initial_exploration_steps": 150,
+    "total_steps": 200,
+    "refit_every": 100,
+    "rollouts_per_refit": 1000,
+    "rollout_batch_size": 500,
+    "sac_updates_per_step": 2,
+    "sac_batch_size": 64,
+    "sac_hidden_size": 32,
+    "eval_interval_steps": 100,
+    "eval_episodes": 1,
+    "epoch_length": 50,
+}
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _run(tmp_path: Path, hotgpd: Any, method: str, name: str, **extra: Any) -> Any:
+    cfg = resolve("sparse-reacher", method, seed=1, **{**TINY, **extra})
+    opts = RunOptions(run_dir=tmp_path / name, progress=False, model_overrides=SMALL_MODEL)
+    with Client(name, endpoint=hotgpd.endpoint, timeout=60.0) as client:
+        result = train(cfg, opts, client)
+        status = client.status()
+    return cfg, result, status
+
+
+def test_hot_gp_loop_tiny_budget(tmp_path: Path, hotgpd: Any) -> None:
+    cfg, result, status = _run(tmp_path, hotgpd, "hot-gp", "loop-hotgp")
+    run = result.run_dir
+    for name in ("config.json", "metrics.csv", "refits.csv", "learning_curve.png", "summary.json"):
+        assert (run / name).stat().st_size > 0, name
+    assert any((run / "tb").iterdir()), "no TensorBoard events"
+    assert json.loads((run / "config.json").read_text())["train"]["method"] == "hot-gp"
+    assert (run / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # One fit after the initial exploration, then one per refit_every real steps.
+    refits = _rows(run / "refits.csv")
+    versions = [int(r["version"]) for r in refits]
+    assert len(refits) == 1 + cfg.total_steps // cfg.refit_every
+    assert versions == sorted(versions) and len(set(versions)) == len(versions)
+    assert result.model_version == versions[-1] == status.version >= 3
+    # Every real transition reached the server.
+    assert status.num_transitions == cfg.initial_exploration_steps + cfg.total_steps
+    # q_lo follows the schedule, refit by refit.
+    q = [float(r["q_lo"]) for r in refits]
+    assert q[0] == pytest.approx(cfg.q_lo_start)
+    assert all(b > a for a, b in zip(q, q[1:], strict=False))
+
+    evals = _rows(run / "metrics.csv")
+    assert [int(r["step"]) for r in evals] == [0, 100, 200]
+    assert all(np.isfinite(float(r["eval_return"])) for r in evals)
+    assert int(evals[-1]["sac_updates"]) > 0
+    # Real-data ratio 0: SAC's updates sampled imagined rows only.
+    assert result.sac_rows_real == 0
+    assert result.sac_rows_imagined == int(evals[-1]["sac_updates"]) * cfg.sac_batch_size
+
+
+def test_real_data_ratio_mixes_batches(tmp_path: Path, hotgpd: Any) -> None:
+    cfg, result, _ = _run(
+        tmp_path, hotgpd, "mean", "loop-mixed", real_data_ratio=0.25, total_steps=100
+    )
+    total = result.sac_rows_real + result.sac_rows_imagined
+    assert total > 0
+    assert result.sac_rows_real == pytest.approx(0.25 * total, rel=0.02)
+
+
+def test_model_free_sac_needs_no_server(tmp_path: Path) -> None:
+    cfg = resolve("sparse-reacher", "sac", seed=0, **{**TINY, "total_steps": 100})
+    result = train(cfg, RunOptions(run_dir=tmp_path / "sac", progress=False))
+    assert result.sac_rows_imagined == 0 and result.sac_rows_real > 0
+    assert result.model_version == 0
+    assert (tmp_path / "sac" / "learning_curve.png").exists()
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "hotgp", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "needle"),
+    [("--task", "no-such-task", "unknown task"), ("--method", "no-such-method", "unknown method")],
+)
+def test_cli_rejects_unknown_task_or_method(flag: str, value: str, needle: str) -> None:
+    args = {"--task": "sparse-reacher", "--method": "hot-gp", flag: value}
+    proc = _cli("train", *[x for kv in args.items() for x in kv], "--steps", "10")
+    assert proc.returncode == 2, proc.stderr
+    assert needle in proc.stderr and value in proc.stderr
+    assert "sparse-reacher" in proc.stderr or "hot-gp" in proc.stderr  # lists valid names
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_rejects_unknown_config_key() -> None:
+    proc = _cli("train", "--task", "reacher", "--method", "sac", "--set", "no_such_key=1")
+    assert proc.returncode == 2
+    assert "unknown config key" in proc.stderr and "Traceback" not in proc.stderr
