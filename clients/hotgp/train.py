@@ -27,7 +27,7 @@ import csv
 import json
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -77,12 +77,24 @@ class RunOptions:
     progress: bool = True
     """Show a progress bar with ETA and the last evaluation return."""
     tensorboard: bool = True
-    max_eval_episode_steps: int | None = None
-    """Cap on evaluation episode length (None: the task's own)."""
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+    """Merged into the server's ModelConfig JSON (e.g. ``{"mlp": {"hidden": 64}}``)."""
 
 
-def model_config(cfg: TrainConfig) -> dict[str, Any]:
-    """The server's ``ModelConfig`` JSON for this run (only what the loop config sets)."""
+def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def model_config(cfg: TrainConfig, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The server's ``ModelConfig`` JSON for this run: what the loop config sets, then
+    ``overrides`` (nested keys merge)."""
+    return _merge(_model_config(cfg), overrides or {})
+
+
+def _model_config(cfg: TrainConfig) -> dict[str, Any]:
     mlp = {"lr": cfg.model_lr, "weight_decay": cfg.model_weight_decay}
     if cfg.model_kind == "ensemble":
         return {
@@ -106,7 +118,14 @@ def model_config(cfg: TrainConfig) -> dict[str, Any]:
 
 
 class ImaginedBuffer(ReplayBuffer):
-    """SB3's replay buffer with a vectorized ``extend`` for whole rollout batches."""
+    """SB3's replay buffer with a vectorized ``extend`` and a count of sampled rows."""
+
+    drawn: int = 0
+    """Rows handed to the learner so far (shows which data SAC actually trained on)."""
+
+    def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
+        self.drawn += batch_size
+        return super().sample(batch_size, env)
 
     def extend(
         self,
@@ -391,6 +410,10 @@ class RunResult:
     seconds_per_real_step: float
     model_version: int
     timings: dict[str, float]
+    sac_rows_real: int = 0
+    """Rows of real data SAC's updates sampled."""
+    sac_rows_imagined: int = 0
+    """Rows of imagined data SAC's updates sampled."""
 
 
 def _make_sac(cfg: TrainConfig, env: gym.Env) -> SAC:
@@ -535,7 +558,7 @@ def train(
         )
 
     if client is not None:
-        client.create(spec.obs_dim, spec.act_dim, model_config(cfg))
+        client.create(spec.obs_dim, spec.act_dim, model_config(cfg, opts.model_overrides))
         with _timed(timings, "model_wait"):
             absorb(submit().result(), 0)
 
@@ -630,6 +653,8 @@ def train(
         ),
         model_version=version,
         timings=timings.as_dict(),
+        sac_rows_real=real_rb.drawn,
+        sac_rows_imagined=imagined.drawn,
     )
     (opts.run_dir / "summary.json").write_text(
         json.dumps({**result.__dict__, "run_dir": str(result.run_dir)}, indent=2)
