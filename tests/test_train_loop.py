@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import subprocess
 import sys
@@ -71,7 +72,7 @@ def test_hot_gp_loop_tiny_budget(tmp_path: Path, hotgpd: Any) -> None:
     # q_lo follows the schedule, refit by refit.
     q = [float(r["q_lo"]) for r in refits]
     assert q[0] == pytest.approx(cfg.q_lo_start)
-    assert all(b > a for a, b in zip(q, q[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(q))
 
     evals = _rows(run / "metrics.csv")
     assert [int(r["step"]) for r in evals] == [0, 100, 200]
@@ -83,7 +84,7 @@ def test_hot_gp_loop_tiny_budget(tmp_path: Path, hotgpd: Any) -> None:
 
 
 def test_real_data_ratio_mixes_batches(tmp_path: Path, hotgpd: Any) -> None:
-    cfg, result, _ = _run(
+    _cfg, result, _ = _run(
         tmp_path, hotgpd, "mean", "loop-mixed", real_data_ratio=0.25, total_steps=100
     )
     total = result.sac_rows_real + result.sac_rows_imagined
@@ -101,7 +102,11 @@ def test_model_free_sac_needs_no_server(tmp_path: Path) -> None:
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "hotgp", *args], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "hotgp", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
     )
 
 
