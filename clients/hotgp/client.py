@@ -412,6 +412,7 @@ class Client:
         request = pb.TransitionsRequest(**{k: encode(v) for k, v in arrays.items()})
         ok, version = self.call("transitions", request)
         assert isinstance(ok, pb.TransitionsResult)
+        self._dims = (arrays["states"].shape[1], arrays["actions"].shape[1])
         return PushResult(ok.accepted, ok.num_transitions, ok.created, version)
 
     def fit(self, from_scratch: bool = False, timeout: float | None = None) -> FitReport:
