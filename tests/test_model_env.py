@@ -235,3 +235,25 @@ def test_bad_arguments_raise(start: np.ndarray, kwargs: dict[str, Any], match: s
 def test_step_before_reset_raises() -> None:
     with pytest.raises(RuntimeError, match="reset"):
         _env().step(np.zeros(M, dtype=np.float32))
+
+
+def test_a_second_sb3_algorithm_trains_in_the_model() -> None:
+    """The module docstring's example, on the fake client: TD3 learns in ModelEnv."""
+    from stable_baselines3 import TD3
+
+    client = LinearClient()
+    env = _env(client, horizon=10, seed=0)
+    agent = TD3(
+        "MlpPolicy",
+        env,
+        seed=0,
+        learning_starts=20,
+        train_freq=1,
+        device="cpu",
+        policy_kwargs={"net_arch": [16, 16]},
+    )
+    agent.learn(total_timesteps=60)
+    assert agent.num_timesteps == 60
+    assert len(client.calls) == 60  # every step went through the model
+    action, _ = agent.predict(START[1], deterministic=True)
+    assert action.shape == (M,) and np.all(np.abs(action) <= 1.0)

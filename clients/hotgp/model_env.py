@@ -11,7 +11,8 @@ Example: train SB3's TD3 in the model (the loop's learner is SAC; any other work
     import numpy as np
     from stable_baselines3 import TD3
 
-    from hotgp import Client, ModelEnv, tasks
+    from hotgp import Client, tasks
+    from hotgp.model_env import ModelEnv
 
     spec = tasks.TASKS["sparse-reacher"]
     client = Client(model="sparse-reacher-demo")  # a fitted model on a running hotgpd

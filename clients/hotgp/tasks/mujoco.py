@@ -29,8 +29,12 @@ arm of reach 0.1 + 0.11 = 0.21 with the target uniform in a disk of radius 0.2, 
 taken literally would reward most of the workspace. We keep the reference's radius
 *relative to the arm's reach*: 0.2 / 0.99 × 0.21 ≈ 0.042, rounded to **ε = 0.05**, the
 usual sparse-reaching threshold (Fetch's ``distance_threshold`` and dm_control's easy
-reacher target). The boundary counts as success (``≤``). Pass ``success_radius=`` to
-:func:`hotgp.tasks.make` for another value.
+reacher target). The boundary counts as success (``≤``). Measured with uniform random
+actions (300 episodes of 50 steps): at ε = 0.05, 5% of steps succeed and 49% of episodes
+see at least one success (sparse, yet found by exploration); at ε = 0.2, 57% of random
+steps would already succeed. Pass ``success_radius=`` to :func:`hotgp.tasks.make` for
+another value (``TaskSpec.reward_fn`` uses the default radius; build your own with
+:func:`sparse_reacher_reward` for another).
 """
 
 from __future__ import annotations
