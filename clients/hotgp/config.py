@@ -84,6 +84,8 @@ TASK_HYPERPARAMS: dict[str, TaskHyperparams] = {
         sac_target_update_interval=1,
         sac_buffer_size=400_000,
     ),
+    # Pusher episodes are 100 steps, iterations 150: as in the reference, each iteration is
+    # one episode plus a 50-step fragment cut by the iteration-start reset.
     "pusher": TaskHyperparams(total_steps=20_000, q_lo_end=0.5, **_MUJOCO_COMMON),
     # The reference has no hot_gp config for the dense Reacher; 0.3 is its hucrl_reacher value.
     "reacher": TaskHyperparams(

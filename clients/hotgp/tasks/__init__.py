@@ -234,7 +234,9 @@ def make(name: str, seed: int | None = None, **kwargs: Any) -> gym.Env[Array, Ar
     observation spaces (with ``seed + 1`` and ``seed + 2``, as the reference does).
     ``max_episode_steps`` changes the truncation limit; other keyword arguments go to the
     underlying environment (e.g. ``success_radius`` for the sparse Reacher, Gymnasium's
-    reward weights, or VMAS scenario options).
+    reward weights, or VMAS scenario options). Arguments that change the reward or the
+    termination (a sparse-Reacher radius, ``continuing_task=False`` on a maze) leave the
+    spec's ``reward_fn``/``termination_fn`` describing the defaults.
     """
     spec = TASKS.get(name)
     if spec is None:

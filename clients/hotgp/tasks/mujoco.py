@@ -22,6 +22,9 @@ Sparse Reacher
 --------------
 ``r = 1[‖fingertip − target‖ ≤ ε] − c·‖a‖²`` on the post-step positions (like the
 reference's PETS Reacher, whose reward is computed after stepping), c ∈ {0, 0.1, 0.3}.
+Dynamics, observation, resets and the 50-step limit (1 s at dt = 0.02) are Reacher-v5's;
+the reference's 150-step trials belong to its PETS 3-D arm (``max_episode_steps=`` changes
+it). The loop's 150-step iterations are then exactly three episodes.
 
 The reference has no sparse-Reacher code; its config says ``epsilon: 0.2`` for the PETS
 Reacher3D arm, whose links sum to 0.1 + 0.4 + 0.321 + 0.168 ≈ 0.99. Reacher-v5 is a planar
