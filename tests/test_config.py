@@ -172,3 +172,14 @@ def test_config_is_frozen_and_serializable() -> None:
     assert TrainConfig(**d) == cfg
     assert cfg.eval_every == 20 * 150
     assert resolve("reacher", "mbpo", eval_interval_steps=500).eval_every == 500
+
+
+def test_docstring_examples_run() -> None:
+    import doctest
+
+    import hotgp.config
+    import hotgp.tasks
+
+    for module in (hotgp.config, hotgp.tasks):
+        result = doctest.testmod(module)
+        assert result.attempted > 0 and result.failed == 0, module.__name__
