@@ -220,6 +220,7 @@ def test_spaces_and_termination_from_a_task_spec() -> None:
         (np.full((2, D), np.nan), {}, "NaN"),
         (np.zeros((2, D + 1)), {}, "dim 4"),
         (START, {"horizon": 0}, "horizon"),
+        (START, {"rule": "hucrl"}, "eta"),
     ],
 )
 def test_bad_arguments_raise(start: np.ndarray, kwargs: dict[str, Any], match: str) -> None:

@@ -145,6 +145,10 @@ class ModelEnv(gym.Env[Array, Array]):
             horizon = spec.max_episode_steps
         if horizon < 1:
             raise ValueError("horizon must be >= 1")
+        if rule == "hucrl":
+            # hucrl needs a per-row hallucination input eta that a plain Gymnasium action
+            # does not carry; the random-search variant needs none.
+            raise ValueError("ModelEnv cannot supply hucrl's eta; use rule='hucrl_search'")
         if termination_fn is None and spec is not None:
             termination_fn = spec.termination_fn
 
