@@ -1,0 +1,18 @@
+//! # hotgpd
+//!
+//! The HOT-GP model server: Zenoh queryables `<prefix>/<model>/{create,transitions,fit,
+//! rollout,status}` over the `hotgp-model` library, with transitions and snapshots in
+//! SQLite. `main.rs` is thin: it parses flags ([`config`]), opens the [`service::Service`]
+//! and calls [`server::run`].
+
+pub mod array;
+pub mod bench;
+pub mod config;
+pub mod error;
+pub mod fitqueue;
+pub mod pb;
+pub mod report;
+pub mod rules;
+pub mod server;
+pub mod service;
+pub mod storage;

@@ -1,0 +1,109 @@
+//! `hotgpd`: thin entry point. Flags and config in `config`, handlers in `service`, the
+//! Zenoh loop in `server`.
+
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::Parser;
+use hotgpd::config::{Cli, Command, ServeArgs, Settings};
+use hotgpd::service::Service;
+use tracing_subscriber::EnvFilter;
+
+// Measured faster than the system allocator for the model's many small tensors (DESIGN.md).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn init_logging(filter: &str) -> anyhow::Result<()> {
+    let filter = EnvFilter::try_new(filter).with_context(|| format!("bad --log filter {filter:?}"))?;
+    // Logs go to stderr so stdout stays clean for the benchmark's JSON line.
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        // Colour codes only on a terminal: test harnesses read the log as text.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        None => serve(&cli.serve),
+        Some(Command::Serve(args)) => serve(args),
+        Some(Command::InprocBench(args)) => init_logging(&args.log).and_then(|()| hotgpd::bench::run(args)),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("hotgpd: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn serve(args: &ServeArgs) -> anyhow::Result<()> {
+    let settings = Settings::resolve(args)?;
+    init_logging(&settings.log)?;
+    let zenoh_config = settings.zenoh_config()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("hotgpd")
+        .build()?;
+    runtime.block_on(async {
+        let data_dir = settings.data_dir.clone();
+        let max_batch = settings.max_batch;
+        // Restoring reads every model's data and snapshot from disk: blocking work.
+        let service = tokio::task::spawn_blocking(move || Service::open(&data_dir, max_batch)).await??;
+        let service = Arc::new(service);
+        let listen = zenoh_config.get_json("listen/endpoints").unwrap_or_default();
+        let mode = zenoh_config.get_json("mode").unwrap_or_default();
+        let session = zenoh::open(zenoh_config)
+            .await
+            .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+        tracing::info!(
+            listen = %listen,
+            mode = %mode,
+            data_dir = %settings.data_dir.display(),
+            database = %service.store().path().display(),
+            models = service.model_names().len(),
+            max_batch = settings.max_batch,
+            "hotgpd started"
+        );
+        hotgpd::server::run(
+            session,
+            Arc::clone(&service),
+            settings.key_prefix.clone(),
+            shutdown_signal(),
+        )
+        .await?;
+        drop(service);
+        tracing::info!("stopped");
+        anyhow::Ok(())
+    })
+}
+
+/// Resolves on SIGINT or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!("cannot listen for SIGINT: {e}");
+            std::future::pending::<()>().await;
+        }
+    };
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::error!("cannot listen for SIGTERM: {e}");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("SIGINT"),
+        _ = term => tracing::info!("SIGTERM"),
+    }
+}

@@ -1,0 +1,172 @@
+//! The Zenoh side: one queryable per operation (`<prefix>/*/<op>`), one task per query,
+//! exactly one reply per query, and a designed shutdown.
+//!
+//! Threads: the async tasks only move bytes. Decoding, validation, SQLite commits and
+//! rollouts run on tokio's blocking pool (many rollouts in parallel); fits run on their
+//! own per-model threads ([`Service::fit`]). So the Zenoh runtime is never blocked by model
+//! math or disk.
+//!
+//! Shutdown: when `shutdown` resolves, the receive loops stop taking queries, the
+//! queryables are undeclared, requests waiting for a fit are answered with an error,
+//! in-flight handlers (transitions commits, rollouts) get [`SHUTDOWN_GRACE`] to finish and
+//! reply, and the session is closed. The caller then drops the service, closing SQLite.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+
+use prost::Message;
+use tokio::sync::watch;
+use tokio::task::JoinSet;
+use zenoh::query::Query;
+use zenoh::Session;
+
+use crate::error::ServiceError;
+use crate::pb;
+use crate::service::{parse_key, Op, Service};
+
+/// How long in-flight handlers may take to finish after a shutdown signal.
+pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+
+/// Serves until `shutdown` resolves, then shuts down as described in the module docs.
+pub async fn run(
+    session: Session,
+    service: Arc<Service>,
+    prefix: String,
+    shutdown: impl Future<Output = ()>,
+) -> anyhow::Result<()> {
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let mut queryables = Vec::new();
+    for op in Op::ALL {
+        let key = format!("{prefix}/*/{}", op.as_str());
+        let q = session
+            .declare_queryable(key.clone())
+            .await
+            .map_err(|e| anyhow::anyhow!("declaring queryable {key}: {e}"))?;
+        tracing::debug!(%key, "queryable declared");
+        queryables.push((op, q));
+    }
+    tracing::info!(prefix = %prefix, "serving {}/<model>/{{create,transitions,fit,rollout,status}}", prefix);
+
+    // All queries from the five queryables, in one stream.
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Op, Query)>();
+    let mut receivers = JoinSet::new();
+    for (op, q) in &queryables {
+        let (op, handler, tx) = (*op, q.handler().clone(), tx.clone());
+        receivers.spawn(async move {
+            while let Ok(query) = handler.recv_async().await {
+                if tx.send((op, query)).is_err() {
+                    break;
+                }
+            }
+        });
+    }
+    drop(tx);
+
+    let mut handlers = JoinSet::new();
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            next = rx.recv() => match next {
+                Some((op, query)) => {
+                    handlers.spawn(handle(Arc::clone(&service), prefix.clone(), op, query, stop_rx.clone()));
+                }
+                None => break,
+            },
+        }
+        // Reap finished handlers so the set holds only in-flight ones.
+        while handlers.try_join_next().is_some() {}
+    }
+
+    tracing::info!(in_flight = handlers.len(), "shutting down");
+    receivers.abort_all();
+    for (op, q) in queryables {
+        if let Err(e) = q.undeclare().await {
+            tracing::warn!(op = op.as_str(), "undeclaring queryable: {e}");
+        }
+    }
+    // Queries taken but not yet started still get their reply.
+    while let Ok((op, query)) = rx.try_recv() {
+        handlers.spawn(handle(Arc::clone(&service), prefix.clone(), op, query, stop_rx.clone()));
+    }
+    let _ = stop_tx.send(true);
+    let drained = tokio::time::timeout(SHUTDOWN_GRACE, async { while handlers.join_next().await.is_some() {} }).await;
+    if drained.is_err() {
+        tracing::warn!(
+            left = handlers.len(),
+            "in-flight requests did not finish in {SHUTDOWN_GRACE:?}"
+        );
+        handlers.abort_all();
+    }
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
+    tracing::info!("zenoh session closed");
+    Ok(())
+}
+
+/// Answers one query, exactly once.
+async fn handle(service: Arc<Service>, prefix: String, op: Op, query: Query, mut stop: watch::Receiver<bool>) {
+    let key = query.key_expr().as_str().to_string();
+    let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let reply = match parse_key(&prefix, &key) {
+        Err(e) => {
+            tracing::debug!(%key, "{e}");
+            Service::error_reply(Some(op), &e)
+        }
+        Ok((model, _)) => {
+            let model = model.to_string();
+            match op {
+                Op::Fit => match service.fit(&model, &payload) {
+                    Err(resp) => resp.encode_to_vec(),
+                    Ok(rx) => {
+                        tokio::select! {
+                            r = rx => match r {
+                                Ok(resp) => resp.encode_to_vec(),
+                                Err(_) => Service::error_reply(Some(op), &ServiceError::internal("the fit worker went away")),
+                            },
+                            _ = stop.wait_for(|s| *s) => Service::error_reply(
+                                Some(op),
+                                &ServiceError::internal("hotgpd is shutting down; the fit was abandoned"),
+                            ),
+                        }
+                    }
+                },
+                _ => {
+                    let svc = Arc::clone(&service);
+                    let name = model.clone();
+                    match tokio::task::spawn_blocking(move || svc.handle_sync(op, &name, &payload)).await {
+                        Ok(bytes) => bytes,
+                        Err(e) => {
+                            Service::error_reply(Some(op), &ServiceError::internal(format!("handler failed: {e}")))
+                        }
+                    }
+                }
+            }
+        }
+    };
+    log_outcome(op, &key, &reply);
+    if let Err(e) = query.reply(query.key_expr().clone(), reply.clone()).await {
+        // A wildcard query key cannot carry a reply sample; an error reply always can.
+        tracing::debug!(%key, "reply failed ({e}); sending it as an error reply");
+        if let Err(e) = query.reply_err(reply).await {
+            tracing::warn!(%key, "error reply failed too: {e}");
+        }
+    }
+}
+
+/// Debug-logs the outcome; every response has the error at field 3.
+fn log_outcome(op: Op, key: &str, reply: &[u8]) {
+    if !tracing::enabled!(tracing::Level::DEBUG) {
+        return;
+    }
+    match pb::StatusResponse::decode(reply) {
+        Ok(pb::StatusResponse {
+            result: Some(pb::status_response::Result::Error(e)),
+            ..
+        }) => tracing::debug!(op = op.as_str(), %key, code = e.code, "error: {}", e.message),
+        _ => tracing::debug!(op = op.as_str(), %key, bytes = reply.len(), "ok"),
+    }
+}
