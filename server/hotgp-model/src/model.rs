@@ -257,6 +257,14 @@ impl HotGpModel {
         self.last_report.as_ref()
     }
 
+    /// A new, unfitted model with these dims and config whose version count continues
+    /// from this one's (a server's from-scratch refit must not make versions go back).
+    pub fn fresh(&self) -> Result<Self, ModelError> {
+        let mut m = Self::new(self.dims, self.config.clone())?;
+        m.version = self.version;
+        Ok(m)
+    }
+
     /// Refit on all of `data` (warm start from the current weights).
     pub fn fit(&mut self, data: &Transitions) -> Result<FitReport, ModelError> {
         let started = Instant::now();
