@@ -175,7 +175,13 @@ class MixedBuffer(ReplayBuffer):
             parts.append(self.imagined.sample(batch_size - n_real, env))
         if len(parts) == 1:
             return parts[0]
-        return ReplayBufferSamples(*(torch.cat(xs) for xs in zip(*parts, strict=True)))
+        # Optional fields (e.g. n-step ``discounts``) are None in both parts.
+        return ReplayBufferSamples(
+            *(
+                None if any(x is None for x in xs) else torch.cat(xs)
+                for xs in zip(*parts, strict=True)
+            )
+        )
 
 
 class RealData:
