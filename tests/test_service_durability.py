@@ -40,14 +40,11 @@ def assert_bit_identical(a: dict[str, Rollout], b: dict[str, Rollout]) -> None:
                 assert u.tobytes() == v.tobytes(), f"{rule}.{field} changed across the restart"
 
 
-def test_kill_9_while_pushing_loses_no_acknowledged_transition(
-    hotgpd_factory: Callable[..., Hotgpd],
-) -> None:
-    server = hotgpd_factory()
-    with server.client("durable") as client:
-        version, _ = fitted_model(client, n=300)
-    before = probe(server)
+def push_until_killed(server: Hotgpd, base: int, target: int) -> tuple[int, int, BaseException]:
+    """Push batches in a thread; kill -9 the server once ``target`` rows were acked.
 
+    Returns (rows acked, rows of the batch in flight at the kill, the pusher's error).
+    """
     acked = 0
     in_flight = 0
     stop_reason: list[BaseException] = []
@@ -57,7 +54,7 @@ def test_kill_9_while_pushing_loses_no_acknowledged_transition(
         nonlocal acked, in_flight
         with server.client("durable", timeout=5.0) as pusher:
             for i in range(100_000):
-                batch = synthetic(BATCH, seed=1000 + i)
+                batch = synthetic(BATCH, seed=base * 1000 + i)
                 in_flight = BATCH
                 try:
                     ack = pusher.push_transitions(*batch)
@@ -65,11 +62,11 @@ def test_kill_9_while_pushing_loses_no_acknowledged_transition(
                     stop_reason.append(exc)
                     return
                 in_flight = 0
-                acked += ack.accepted
-                if ack.num_transitions != 300 + acked:
+                if ack.num_transitions != base + acked + ack.accepted:
                     stop_reason.append(AssertionError(f"ack {ack} after {acked} acked"))
                     return
-                if acked >= 40 * BATCH:
+                acked += ack.accepted
+                if acked >= target:
                     enough.set()
 
     thread = threading.Thread(target=push_forever, daemon=True)
@@ -81,23 +78,37 @@ def test_kill_9_while_pushing_loses_no_acknowledged_transition(
     assert not thread.is_alive(), "the pusher must notice the dead server"
     assert stop_reason, "the pusher stopped without an error"
     assert isinstance(stop_reason[0], HotGpError), stop_reason[0]
-    acked_total = 300 + acked
+    return acked, in_flight, stop_reason[0]
 
-    restarted = hotgpd_factory(data_dir=server.data_dir)
-    with restarted.client("durable") as client:
-        status = client.status()
-    assert status.num_transitions >= acked_total, (
-        f"{acked_total} transitions were acknowledged, {status.num_transitions} restored"
-    )
-    assert status.num_transitions in (acked_total, acked_total + in_flight), (
-        f"restored {status.num_transitions}: neither the {acked_total} acked nor that plus "
-        f"the {in_flight} in flight"
-    )
-    assert (status.state_dim, status.action_dim) == (STATE_DIM, ACTION_DIM)
-    assert status.version == version and status.last_fit is not None
-    assert status.last_fit.version == version
-    assert status.config["gp"]["num_inducing"] == SMALL_CONFIG["gp"]["num_inducing"]
-    assert_bit_identical(before, probe(restarted))
+
+def test_kill_9_while_pushing_loses_no_acknowledged_transition(
+    hotgpd_factory: Callable[..., Hotgpd],
+) -> None:
+    server = hotgpd_factory()
+    with server.client("durable") as client:
+        version, _ = fitted_model(client, n=300)
+    before = probe(server)
+    stored = 300
+    for round_, target in enumerate((40 * BATCH, 7 * BATCH + 3, 1)):
+        acked, in_flight, _ = push_until_killed(server, stored, target)
+        acked_total = stored + acked
+        server = hotgpd_factory(data_dir=server.data_dir)
+        with server.client("durable") as client:
+            status = client.status()
+        assert status.num_transitions >= acked_total, (
+            f"round {round_}: {acked_total} transitions were acknowledged, "
+            f"{status.num_transitions} restored"
+        )
+        assert status.num_transitions in (acked_total, acked_total + in_flight), (
+            f"round {round_}: restored {status.num_transitions}: neither the {acked_total} "
+            f"acked nor that plus the {in_flight} in flight"
+        )
+        assert (status.state_dim, status.action_dim) == (STATE_DIM, ACTION_DIM)
+        assert status.version == version and status.last_fit is not None
+        assert status.last_fit.version == version
+        assert status.config["gp"]["num_inducing"] == SMALL_CONFIG["gp"]["num_inducing"]
+        assert_bit_identical(before, probe(server))
+        stored = status.num_transitions
 
 
 def test_sigterm_restart_restores_every_model(hotgpd_factory: Callable[..., Hotgpd]) -> None:

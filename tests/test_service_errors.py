@@ -318,7 +318,11 @@ def test_hucrl_eta_missing_or_out_of_range(good: Client, still_serving: Callable
 def test_bad_config(
     server: Hotgpd, still_serving: Callable[[], None], config: dict[str, Any]
 ) -> None:
-    with server.client("badconfig") as client:
+    name = "badconfig-" + "-".join(sorted(config))
+    for value in config.values():
+        if isinstance(value, dict):
+            name += "-" + "-".join(sorted(value))
+    with server.client(name) as client:
         expect_error("INVALID_ARGUMENT", client.create, D, M, config=config)
         expect_error("UNKNOWN_MODEL", client.status)
     request = pb.CreateRequest(state_dim=D, action_dim=M, config_json="{not json")
@@ -336,6 +340,30 @@ def test_bad_create_dims(server: Hotgpd, still_serving: Callable[[], None]) -> N
 
 
 # ---- keys -------------------------------------------------------------------------------------
+
+
+def raw_get(server: Hotgpd, key: str, payload: bytes) -> bytes:
+    """One Zenoh get on any key expression; the first reply's payload."""
+    import zenoh
+    from hotgp.client import client_config
+
+    with zenoh.open(client_config(server.endpoint)) as session:
+        reply = session.get(key, payload=payload, timeout=10.0).recv()
+        assert reply.ok is not None, reply.err
+        return reply.ok.payload.to_bytes()
+
+
+@pytest.mark.parametrize("model", ["a+b", "caf\u00e9", "sp ace"])
+def test_bad_model_name_is_a_bad_key(
+    server: Hotgpd, still_serving: Callable[[], None], model: str
+) -> None:
+    for operation in ("status", "transitions", "rollout", "fit", "create"):
+        data = raw_get(server, f"hotgp/{model}/{operation}", b"")
+        response = pb.StatusResponse.FromString(data)  # every response decodes as one
+        assert response.WhichOneof("result") == "error", (model, operation)
+        code = pb.ErrorCode.Name(response.error.code)
+        assert code == "BAD_KEY", (model, operation, code, response.error.message)
+    still_serving()
 
 
 def test_unknown_operation_is_a_bad_key(server: Hotgpd, still_serving: Callable[[], None]) -> None:

@@ -91,9 +91,10 @@ def test_rollouts_are_served_from_the_old_version_during_a_fit(hotgpd: Hotgpd) -
         assert after.version == second.version
         assert not np.array_equal(after.next_states, before.next_states)
         status = client.status()
-        assert status.version == second.version and not status.fitting
+        assert status.version == second.version
         assert status.last_fit is not None and status.last_fit.version == second.version
         assert status.last_fit.num_transitions == ROWS + 500
+        assert not status.fitting, "the fit has replied: status must not say it is running"
 
 
 def test_a_fit_requested_during_a_fit_is_answered_by_the_next_fit(hotgpd: Hotgpd) -> None:

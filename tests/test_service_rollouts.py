@@ -89,7 +89,6 @@ def test_create_push_fit_status(server: Hotgpd, fitted: Fitted) -> None:
     assert status.model == "rules"
     assert (status.state_dim, status.action_dim) == (STATE_DIM, ACTION_DIM)
     assert status.num_transitions == 400 and status.version == fitted.version
-    assert not status.fitting
     assert status.config["gp"]["num_inducing"] == SMALL_CONFIG["gp"]["num_inducing"]
     assert status.config["mlp"]["hidden"] == SMALL_CONFIG["mlp"]["hidden"]
     fit = status.last_fit
@@ -106,6 +105,7 @@ def test_create_push_fit_status(server: Hotgpd, fitted: Fitted) -> None:
     # The server's default rule (unset in create) is HOT-GP with the band [0.5, 1].
     assert status.default_rule is not None and status.default_rule.name == "hot_gp"
     assert status.default_rule.params["q_lo"] == 0.5 and status.default_rule.params["q_hi"] == 1
+    assert not status.fitting, "the fit has replied: status must not say it is running"
 
 
 def test_create_is_idempotent_and_keeps_the_data(fitted: Fitted) -> None:
