@@ -268,3 +268,19 @@ def test_rollout_rows_do_not_depend_on_the_batch_they_come_in(fitted: Fitted) ->
     np.testing.assert_allclose(part.next_states, whole.next_states[5:9], rtol=1e-10)
     assert part.cov is not None and whole.cov is not None
     np.testing.assert_allclose(part.cov, whole.cov[5:9], rtol=1e-9, atol=1e-15)
+
+
+def test_status_is_not_fitting_once_the_fit_replied(server: Hotgpd) -> None:
+    """The fit's reply means the fit is over; a status right after must agree."""
+    with server.client("refits") as client:
+        client.create(STATE_DIM, ACTION_DIM, config=SMALL_CONFIG)
+        client.push_transitions(*synthetic(300, seed=6))
+        seen = []
+        for _ in range(10):
+            report = client.fit()
+            status = client.status()
+            seen.append((report.version, status.version, status.fitting))
+        assert all(v == sv for v, sv, _ in seen), seen
+        assert not any(fitting for _, _, fitting in seen), (
+            f"status said fitting=True right after the fit replied: {seen}"
+        )
