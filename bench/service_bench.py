@@ -13,12 +13,13 @@ What it does, in one run (the machine is noisy, so both sides are measured toget
    cost depends on the sizes, not on how long the fit trained);
 2. times ``--reps`` HOT-GP rollouts of ``--n`` states through ``hotgp.Client`` over Zenoh
    (encode, query, server-side validation and model math, reply, decode): p50, p99, mean;
-3. times 100 calls of 1000 states with fresh states and seeds, the "100k imagined
-   transitions per refit" a training loop sees;
-4. stops the server and runs ``hotgpd inproc-bench --data-dir <dir> --model <name> --n
-   <n> --reps <reps>`` on the same stored model (the model library called directly, no
-   Zenoh, no protobuf), which prints a JSON line with ``seconds_per_call_p50`` and
-   ``transitions_per_second``;
+3. (after the rounds) times 100 calls of 1000 states with fresh states and seeds: the
+   "100k imagined transitions per refit" a training loop sees;
+4. runs ``hotgpd inproc-bench --data-dir <dir> --model <name> --n <n> --reps <reps>`` on
+   the same stored model (the model library called directly, no Zenoh, no protobuf), which
+   prints a JSON line with ``seconds_per_call_p50`` and ``transitions_per_second``; steps
+   2 and 4 alternate for ``--rounds`` rounds (these machines are shared and noisy) and the
+   median round of each side is reported;
 5. prints the ratio Zenoh p50 / in-process p50 (goal: <= 1.2, i.e. Zenoh and encoding
    add at most 20%) and writes everything to ``--out`` as JSON.
 """
@@ -114,6 +115,12 @@ def time_encoding(n: int, reps: int = 200) -> float:
     return (time.perf_counter() - started) / reps
 
 
+def median_round(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    """The round with the median p50 (its figures stay consistent with each other)."""
+    ordered = sorted(rounds, key=lambda r: r["seconds_per_call_p50"])
+    return ordered[len(ordered) // 2]
+
+
 def inproc_bench(binary: Path, data_dir: Path, n: int, reps: int) -> dict[str, Any]:
     cmd = [str(binary), "inproc-bench", "--data-dir", str(data_dir), "--model", MODEL]
     cmd += ["--n", str(n), "--reps", str(reps)]
@@ -133,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=1000, help="states per rollout call")
     parser.add_argument("--reps", type=int, default=50, help="timed calls")
     parser.add_argument("--warmup", type=int, default=5, help="untimed calls first")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per side")
     parser.add_argument("--mlp-epochs", type=int, default=30, help="NN epoch cap of the fit")
     parser.add_argument("--gp-epochs", type=int, default=60, help="GP epoch cap of the fit")
     parser.add_argument("--data-dir", type=Path, default=None, help="keep the model here")
@@ -170,15 +178,29 @@ def main(argv: list[str] | None = None) -> int:
             report = client.fit()
             results["fit_seconds"] = report.seconds
             print(f"fit: {report.seconds:.1f} s (version {report.version})", flush=True)
-            results["zenoh"] = time_rollouts(client, args.n, args.reps, args.warmup)
+            # Alternate the two sides so load from other processes hits both alike; the
+            # idle server takes no CPU while inproc-bench runs on its (WAL) database.
+            zen_rounds, inp_rounds = [], []
+            for round_ in range(args.rounds):
+                zen_rounds.append(time_rollouts(client, args.n, args.reps, args.warmup))
+                inp_rounds.append(inproc_bench(binary, server.data_dir, args.n, args.reps))
+                ratio_r = (
+                    zen_rounds[-1]["seconds_per_call_p50"] / inp_rounds[-1]["seconds_per_call_p50"]
+                )
+                print(f"round {round_ + 1}/{args.rounds}: ratio {ratio_r:.3f}", flush=True)
+            results["zenoh_rounds"], results["inproc_rounds"] = zen_rounds, inp_rounds
+            results["zenoh"] = median_round(zen_rounds)
+            results["inproc"] = median_round(inp_rounds)
             results["training_loop"] = time_training_loop(client)
         results["client_encode_decode_seconds"] = time_encoding(args.n)
-        server.stop()
-        results["inproc"] = inproc_bench(binary, server.data_dir, args.n, args.reps)
 
     zen, inp = results["zenoh"], results["inproc"]
     ratio = zen["seconds_per_call_p50"] / inp["seconds_per_call_p50"]
     results["ratio_p50"] = ratio
+    results["ratio_p50_per_round"] = [
+        z["seconds_per_call_p50"] / i["seconds_per_call_p50"]
+        for z, i in zip(zen_rounds, inp_rounds, strict=True)
+    ]
     results["goal_ratio"] = GOAL_RATIO
     loop = results["training_loop"]
     ms = 1e3
