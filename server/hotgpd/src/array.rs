@@ -199,7 +199,7 @@ mod tests {
         f32s.dtype = DType::Float32 as i32;
         assert_eq!(code(matrix(Some(&f32s), "x")), ErrorCode::Dimension);
         let mut unspecified = arr(&[1.0; 6], &[2, 3]);
-        unspecified.dtype = DType::Unspecified as i32;
+        unspecified.dtype = DType::DtypeUnspecified as i32;
         assert_eq!(code(matrix(Some(&unspecified), "x")), ErrorCode::Dimension);
         let mut unknown = arr(&[1.0; 6], &[2, 3]);
         unknown.dtype = 42;

@@ -88,6 +88,39 @@ fn decode<M: Message + Default>(payload: &[u8], what: &str) -> Result<M, Service
     M::decode(payload).map_err(|e| ServiceError::decode(format!("not a valid {what}: {e}")))
 }
 
+/// Parses a `ModelConfig`, rejecting unknown keys at every level: serde's
+/// `deny_unknown_fields` is not on every nested config struct, and a misspelt key that
+/// silently falls back to its default is the worst kind of config bug.
+pub fn parse_config(json: &str) -> Result<ModelConfig, ServiceError> {
+    let invalid = |e: String| ServiceError::invalid(format!("config_json: {e}"));
+    let given: serde_json::Value = serde_json::from_str(json).map_err(|e| invalid(e.to_string()))?;
+    let config: ModelConfig = serde_json::from_value(given.clone()).map_err(|e| invalid(e.to_string()))?;
+    let resolved = serde_json::to_value(&config).map_err(|e| invalid(e.to_string()))?;
+    match unknown_key(&given, &resolved, "") {
+        Some(key) => Err(invalid(format!("unknown key {key:?}"))),
+        None => Ok(config),
+    }
+}
+
+/// The first key path of `given` that `resolved` (the same config with every default
+/// filled in) lacks.
+fn unknown_key(given: &serde_json::Value, resolved: &serde_json::Value, path: &str) -> Option<String> {
+    let (serde_json::Value::Object(g), serde_json::Value::Object(r)) = (given, resolved) else {
+        return None;
+    };
+    g.iter().find_map(|(k, v)| {
+        let here = if path.is_empty() {
+            k.clone()
+        } else {
+            format!("{path}.{k}")
+        };
+        match r.get(k) {
+            None => Some(here),
+            Some(rv) => unknown_key(v, rv, &here),
+        }
+    })
+}
+
 /// All transitions of a model, row-major, in commit order.
 #[derive(Default)]
 struct Data {
@@ -424,7 +457,7 @@ impl Service {
         let config: ModelConfig = if req.config_json.trim().is_empty() {
             ModelConfig::default()
         } else {
-            serde_json::from_str(&req.config_json).map_err(|e| ServiceError::invalid(format!("config_json: {e}")))?
+            parse_config(&req.config_json)?
         };
         let default_rule = rules::resolve(req.default_rule.as_ref(), &rules::default_rule());
         rules::to_model(&default_rule)?;

@@ -251,6 +251,13 @@ fn every_bad_input_gets_its_code_and_the_next_good_one_succeeds() {
         default_rule: None,
     };
     assert_eq!(create_err(&svc, "c", &bad_config), Some(ErrorCode::InvalidArgument));
+    for bad in [r#"{"epochs": 3}"#, r#"{"gp": {"num_inducin": 3}}"#, "not json", "[1]"] {
+        let req = pb::CreateRequest {
+            config_json: bad.into(),
+            ..bad_config.clone()
+        };
+        assert_eq!(create_err(&svc, "c", &req), Some(ErrorCode::InvalidArgument), "{bad}");
+    }
     let bad_rule = pb::CreateRequest {
         state_dim: 3,
         action_dim: 2,
