@@ -56,6 +56,16 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(sock.getsockname()[1])
 
 
+def port_is_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Nothing listens on ``host:port`` now (a bind succeeds)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+        return True
+
+
 class Hotgpd:
     """A hotgpd child process on a free loopback port.
 
@@ -120,6 +130,9 @@ class Hotgpd:
         """Start the process and wait until it serves; RuntimeError if it does not."""
         if self._proc is not None:
             raise RuntimeError("already started")
+        if not port_is_free(self.port):
+            # Checked first: the readiness probe would be answered by whoever holds it.
+            raise RuntimeError(f"cannot start hotgpd: 127.0.0.1:{self.port} is in use")
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self._log_file = open(self.log_path, "ab")  # noqa: SIM115 (closed in stop)
         self._proc = subprocess.Popen(
@@ -148,7 +161,7 @@ class Hotgpd:
                 time.sleep(0.05)
                 continue
             except HotGpError as exc:
-                if exc.code == "UNKNOWN_MODEL":
+                if exc.code == "UNKNOWN_MODEL" and self.running():
                     return
                 raise RuntimeError(
                     f"hotgpd answered the readiness probe with {exc}:\n{self.log_tail()}"
