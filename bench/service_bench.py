@@ -82,6 +82,23 @@ def time_rollouts(client: Client, n: int, reps: int, warmup: int) -> dict[str, A
     }
 
 
+def time_floor(client: Client, reps: int = 200) -> dict[str, float]:
+    """The per-call cost with almost no model math: a status query and a 1-state rollout."""
+    s, a, _, _ = synthetic(1, seed=3)
+    status, one = [], []
+    for i in range(reps):
+        started = time.perf_counter()
+        client.status()
+        status.append(time.perf_counter() - started)
+        started = time.perf_counter()
+        client.rollout(s, a, "hot_gp", seed=i)
+        one.append(time.perf_counter() - started)
+    return {
+        "status_p50": percentile(status, 50),
+        "rollout_1_state_p50": percentile(one, 50),
+    }
+
+
 def time_training_loop(client: Client) -> dict[str, Any]:
     """100 calls of 1000 fresh states: the rollouts a training loop makes per refit."""
     batches = [synthetic(LOOP_ROWS, seed=100 + i)[:2] for i in range(LOOP_CALLS)]
@@ -192,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
             results["zenoh"] = median_round(zen_rounds)
             results["inproc"] = median_round(inp_rounds)
             results["training_loop"] = time_training_loop(client)
+            results["floor"] = time_floor(client)
         results["client_encode_decode_seconds"] = time_encoding(args.n)
 
     zen, inp = results["zenoh"], results["inproc"]
@@ -217,7 +235,13 @@ def main(argv: list[str] | None = None) -> int:
         f"  in-process  p50 {inp['seconds_per_call_p50'] * ms:8.2f} ms   "
         f"{'':19}{inp['transitions_per_second']:10.0f} transitions/s"
     )
-    print(f"  client encode+decode {results['client_encode_decode_seconds'] * ms:.2f} ms/call")
+    floor = results["floor"]
+    print(
+        f"  per-call floor: status {floor['status_p50'] * ms:.2f} ms, 1-state rollout "
+        f"{floor['rollout_1_state_p50'] * ms:.2f} ms; client encode+decode of 1000 states "
+        f"{results['client_encode_decode_seconds'] * ms:.2f} ms"
+    )
+    print(f"  ratio per round: {', '.join(f'{r:.3f}' for r in results['ratio_p50_per_round'])}")
     verdict = "meets" if ratio <= GOAL_RATIO else "misses"
     print(f"  ratio Zenoh / in-process (p50): {ratio:.3f}x  ({verdict} the goal <= {GOAL_RATIO}x)")
     print(
