@@ -59,3 +59,15 @@ def test_a_busy_port_fails_startup_with_the_log(hotgpd_factory: Callable[..., Ho
         assert not second.running()
     finally:
         second.cleanup()
+
+
+def test_readme_example_runs(repo_root: Path) -> None:
+    """The usage example in clients/README.md, run as written (so it never rots)."""
+    import re
+
+    hotgpd_binary()  # fail with the build hint rather than inside the example
+    text = (repo_root / "clients" / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.DOTALL)
+    assert blocks, "clients/README.md has no python example"
+    for block in blocks:
+        exec(compile(block, "clients/README.md", "exec"), {})  # noqa: S102
