@@ -23,8 +23,8 @@ pub fn default_rule() -> pb::Rule {
 /// An unset or empty rule means "the default"; anything else is kept as sent.
 pub fn resolve(rule: Option<&pb::Rule>, default: &pb::Rule) -> pb::Rule {
     match rule {
-        Some(r) if r.rule.is_some() => r.clone(),
-        _ => default.clone(),
+        Some(r) if r.rule.is_some() => *r,
+        _ => *default,
     }
 }
 

@@ -119,8 +119,10 @@ async fn handle(service: Arc<Service>, prefix: String, op: Op, query: Query, mut
         Ok((model, _)) => {
             let model = model.to_string();
             match op {
-                Op::Fit => match service.fit(&model, &payload) {
-                    Err(resp) => resp.encode_to_vec(),
+                // Queueing takes the model registry's lock, which a create may hold across
+                // an fsync: do it on a blocking thread, then wait for the fit here.
+                Op::Fit => match spawn_fit(&service, &model, payload).await {
+                    Err(bytes) => bytes,
                     Ok(rx) => {
                         tokio::select! {
                             r = rx => match r {
@@ -154,6 +156,23 @@ async fn handle(service: Arc<Service>, prefix: String, op: Op, query: Query, mut
         if let Err(e) = query.reply_err(reply).await {
             tracing::warn!(%key, "error reply failed too: {e}");
         }
+    }
+}
+
+async fn spawn_fit(
+    service: &Arc<Service>,
+    model: &str,
+    payload: Vec<u8>,
+) -> Result<tokio::sync::oneshot::Receiver<pb::FitResponse>, Vec<u8>> {
+    let svc = Arc::clone(service);
+    let name = model.to_string();
+    match tokio::task::spawn_blocking(move || svc.fit(&name, &payload)).await {
+        Ok(Ok(rx)) => Ok(rx),
+        Ok(Err(resp)) => Err(resp.encode_to_vec()),
+        Err(e) => Err(Service::error_reply(
+            Some(Op::Fit),
+            &ServiceError::internal(format!("handler failed: {e}")),
+        )),
     }
 }
 

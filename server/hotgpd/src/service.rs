@@ -291,7 +291,7 @@ impl Model {
             fitting: self.fitting(),
             last_fit: current.last_report().map(report::to_pb),
             config_json: self.config_json.clone(),
-            default_rule: Some(self.default_rule.clone()),
+            default_rule: Some(self.default_rule),
         }
     }
 }
@@ -640,11 +640,13 @@ impl Service {
         self: &Arc<Self>,
         name: &str,
         payload: &[u8],
-    ) -> Result<oneshot::Receiver<pb::FitResponse>, pb::FitResponse> {
-        let fail = |e: ServiceError| pb::FitResponse {
+    ) -> Result<oneshot::Receiver<pb::FitResponse>, Box<pb::FitResponse>> {
+        let response = |e: ServiceError| pb::FitResponse {
             version: self.version_of(name),
             result: Some(pb::fit_response::Result::Error(e.to_pb())),
         };
+        // Boxed: the response is large and this is the rare path.
+        let fail = |e: ServiceError| Box::new(response(e));
         let req: pb::FitRequest = decode(payload, "FitRequest").map_err(fail)?;
         let model = self.lookup(name).map_err(fail)?;
         let (tx, rx) = oneshot::channel();
@@ -665,7 +667,7 @@ impl Service {
                 let err = ServiceError::internal(format!("cannot start a fit thread: {e}"));
                 while let Some(batch) = q.next_batch() {
                     for w in batch {
-                        let _ = w.reply.send(fail(err.clone()));
+                        let _ = w.reply.send(response(err.clone()));
                     }
                 }
             }

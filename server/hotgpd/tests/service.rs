@@ -103,7 +103,7 @@ fn fit(svc: &Arc<Service>, name: &str, from_scratch: bool) -> pb::FitResponse {
     let req = pb::FitRequest { from_scratch }.encode_to_vec();
     match svc.fit(name, &req) {
         Ok(rx) => rx.blocking_recv().unwrap(),
-        Err(resp) => resp,
+        Err(resp) => *resp,
     }
 }
 
@@ -318,7 +318,7 @@ fn every_bad_input_gets_its_code_and_the_next_good_one_succeeds() {
 fn fit_raw(svc: &Arc<Service>, name: &str, payload: &[u8]) -> pb::FitResponse {
     match svc.fit(name, payload) {
         Ok(rx) => rx.blocking_recv().unwrap(),
-        Err(resp) => resp,
+        Err(resp) => *resp,
     }
 }
 
@@ -432,10 +432,26 @@ fn push_fit_rollout_every_rule_and_restart_bit_identical() {
             reward_scale: 0,
         })));
         assert_eq!(rollout(&svc, "m", &bad_rule).1.unwrap_err(), ErrorCode::InvalidArgument);
+        let mut nan_state = request(None);
+        let mut s = probe.s.clone();
+        s[3] = f64::NAN;
+        nan_state.states = Some(encode(&s, &[n, D]));
+        assert_eq!(rollout(&svc, "m", &nan_state).1.unwrap_err(), ErrorCode::NonFinite);
+        let mut nan_eta = request(Some(R::Hucrl(pb::HucrlRule { beta: 1.0 })));
+        nan_eta.eta = Some(encode(&vec![f64::INFINITY; n * D], &[n, D]));
+        assert_eq!(rollout(&svc, "m", &nan_eta).1.unwrap_err(), ErrorCode::NonFinite);
+        assert_eq!(
+            rollout(&svc, "m", &rollout_req(&data(0, 1), None, 0)).1.unwrap_err(),
+            ErrorCode::EmptyBatch
+        );
+        assert_eq!(
+            rollout(&svc, "m", &rollout_req(&data(1001, 1), None, 0)).1.unwrap_err(),
+            ErrorCode::BatchTooLarge
+        );
 
         let mut outs = Vec::new();
         for rule in rules.iter().cloned().map(Some).chain([None]) {
-            let (version, r) = rollout(&svc, "m", &request(rule.clone()));
+            let (version, r) = rollout(&svc, "m", &request(rule));
             let r = r.unwrap_or_else(|e| panic!("{rule:?}: {e:?}"));
             assert_eq!(version, 1);
             assert_eq!(r.next_states.as_ref().unwrap().shape, vec![n as u64, D as u64]);
