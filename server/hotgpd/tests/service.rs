@@ -555,3 +555,40 @@ fn le_bytes_helper_matches_numpy_layout() {
         vec![0, 0, 0, 0, 0, 0, 0xf0, 0x3f, 0, 0, 0, 0, 0, 0, 0, 0xc0]
     );
 }
+
+#[test]
+fn parallel_clients_each_get_their_own_answers() {
+    let dir = tempfile::tempdir().unwrap();
+    let svc = open(dir.path(), 100_000);
+    let threads: Vec<_> = (0..8)
+        .map(|i| {
+            let svc = Arc::clone(&svc);
+            std::thread::spawn(move || {
+                let name = format!("w{i}");
+                let rows = 20 + i;
+                for b in 0..3 {
+                    let r = push_ok(&svc, &name, &push_req(&data(rows, (i * 10 + b) as u64)));
+                    assert_eq!(r.num_transitions, ((b + 1) * rows) as u64);
+                }
+                assert_eq!(fit(&svc, &name, false).version, 1);
+                let probe = data(i + 1, 99);
+                for seed in 0..5 {
+                    let (v, r) = rollout(&svc, &name, &rollout_req(&probe, None, seed));
+                    assert_eq!(v, 1);
+                    assert_eq!(r.unwrap().rewards.unwrap().shape, vec![(i + 1) as u64]);
+                }
+                assert_eq!(status(&svc, &name).unwrap().num_transitions, (3 * rows) as u64);
+            })
+        })
+        .collect();
+    for t in threads {
+        t.join().unwrap();
+    }
+    // And the same after a restart.
+    drop(svc);
+    let svc = open(dir.path(), 100_000);
+    for i in 0..8 {
+        let st = status(&svc, &format!("w{i}")).unwrap();
+        assert_eq!((st.num_transitions, st.version), ((3 * (20 + i)) as u64, 1));
+    }
+}
