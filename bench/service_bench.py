@@ -20,8 +20,9 @@ What it does, in one run (the machine is noisy, so both sides are measured toget
    prints a JSON line with ``seconds_per_call_p50`` and ``transitions_per_second``; steps
    2 and 4 alternate for ``--rounds`` rounds (these machines are shared and noisy) and the
    median round of each side is reported;
-5. prints the ratio Zenoh p50 / in-process p50 (goal: <= 1.2, i.e. Zenoh and encoding
-   add at most 20%) and writes everything to ``--out`` as JSON.
+5. prints the ratio Zenoh p50 / in-process p50, per round and its median over rounds
+   (goal: <= 1.2, i.e. Zenoh and encoding add at most 20%), and writes everything to
+   ``--out`` as JSON.
 """
 
 from __future__ import annotations
@@ -157,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=1000, help="states per rollout call")
     parser.add_argument("--reps", type=int, default=50, help="timed calls")
     parser.add_argument("--warmup", type=int, default=5, help="untimed calls first")
-    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per side")
+    parser.add_argument("--rounds", type=int, default=5, help="alternating rounds per side")
     parser.add_argument("--mlp-epochs", type=int, default=30, help="NN epoch cap of the fit")
     parser.add_argument("--gp-epochs", type=int, default=60, help="GP epoch cap of the fit")
     parser.add_argument("--data-dir", type=Path, default=None, help="keep the model here")
@@ -213,12 +214,15 @@ def main(argv: list[str] | None = None) -> int:
         results["client_encode_decode_seconds"] = time_encoding(args.n)
 
     zen, inp = results["zenoh"], results["inproc"]
-    ratio = zen["seconds_per_call_p50"] / inp["seconds_per_call_p50"]
-    results["ratio_p50"] = ratio
-    results["ratio_p50_per_round"] = [
+    per_round = [
         z["seconds_per_call_p50"] / i["seconds_per_call_p50"]
         for z, i in zip(zen_rounds, inp_rounds, strict=True)
     ]
+    # Paired by round (adjacent in time, so alike in load), then the median over rounds.
+    ratio = float(np.median(per_round))
+    results["ratio_p50"] = ratio
+    results["ratio_p50_per_round"] = per_round
+    results["ratio_of_median_p50s"] = zen["seconds_per_call_p50"] / inp["seconds_per_call_p50"]
     results["goal_ratio"] = GOAL_RATIO
     loop = results["training_loop"]
     ms = 1e3
@@ -243,7 +247,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"  ratio per round: {', '.join(f'{r:.3f}' for r in results['ratio_p50_per_round'])}")
     verdict = "meets" if ratio <= GOAL_RATIO else "misses"
-    print(f"  ratio Zenoh / in-process (p50): {ratio:.3f}x  ({verdict} the goal <= {GOAL_RATIO}x)")
+    print(
+        f"  ratio Zenoh / in-process (p50, median over rounds): {ratio:.3f}x  "
+        f"({verdict} the goal <= {GOAL_RATIO}x)"
+    )
     print(
         f"  training loop: {LOOP_CALLS} x {LOOP_ROWS} rollouts per refit = "
         f"{loop['seconds']:.2f} s ({loop['transitions_per_second']:.0f} transitions/s)"
