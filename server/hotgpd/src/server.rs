@@ -36,9 +36,15 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> anyhow::Result<()> {
     let (stop_tx, stop_rx) = watch::channel(false);
+    // One queryable per operation, plus a catch-all `<prefix>/**` that answers BAD_KEY.
+    // Exactly one of them replies to any key: an operation's queryable only when the key
+    // parses, the catch-all only when it does not (see `handle`).
     let mut queryables = Vec::new();
-    for op in Op::ALL {
-        let key = format!("{prefix}/*/{}", op.as_str());
+    let keys = Op::ALL
+        .into_iter()
+        .map(|op| (Some(op), format!("{prefix}/*/{}", op.as_str())))
+        .chain([(None, format!("{prefix}/**"))]);
+    for (op, key) in keys {
         let q = session
             .declare_queryable(key.clone())
             .await
@@ -49,7 +55,7 @@ pub async fn run(
     tracing::info!(prefix = %prefix, "serving {}/<model>/{{create,transitions,fit,rollout,status}}", prefix);
 
     // All queries from the five queryables, in one stream.
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Op, Query)>();
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Option<Op>, Query)>();
     let mut receivers = JoinSet::new();
     for (op, q) in &queryables {
         let (op, handler, tx) = (*op, q.handler().clone(), tx.clone());
@@ -83,7 +89,7 @@ pub async fn run(
     receivers.abort_all();
     for (op, q) in queryables {
         if let Err(e) = q.undeclare().await {
-            tracing::warn!(op = op.as_str(), "undeclaring queryable: {e}");
+            tracing::warn!(op = op.map_or("**", Op::as_str), "undeclaring queryable: {e}");
         }
     }
     // Queries taken but not yet started still get their reply.
@@ -107,49 +113,54 @@ pub async fn run(
     Ok(())
 }
 
-/// Answers one query, exactly once.
-async fn handle(service: Arc<Service>, prefix: String, op: Op, query: Query, mut stop: watch::Receiver<bool>) {
+/// Answers one query, exactly once over all queryables: `op` is the queryable's operation,
+/// `None` for the catch-all. Dropping a query without a reply just ends this queryable's
+/// part in it.
+async fn handle(service: Arc<Service>, prefix: String, op: Option<Op>, query: Query, mut stop: watch::Receiver<bool>) {
     let key = query.key_expr().as_str().to_string();
-    let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-    let reply = match parse_key(&prefix, &key) {
-        Err(e) => {
+    let parsed = parse_key(&prefix, &key);
+    let (op, model) = match (op, parsed) {
+        (Some(op), Ok((model, _))) => (op, model.to_string()),
+        // A bad key is the catch-all's to answer.
+        (Some(_), Err(_)) | (None, Ok(_)) => return,
+        (None, Err(e)) => {
             tracing::debug!(%key, "{e}");
-            Service::error_reply(Some(op), &e)
+            send(&query, &key, Op::Status, Service::error_reply(None, &e)).await;
+            return;
         }
-        Ok((model, _)) => {
-            let model = model.to_string();
-            match op {
-                // Queueing takes the model registry's lock, which a create may hold across
-                // an fsync: do it on a blocking thread, then wait for the fit here.
-                Op::Fit => match spawn_fit(&service, &model, payload).await {
-                    Err(bytes) => bytes,
-                    Ok(rx) => {
-                        tokio::select! {
-                            r = rx => match r {
-                                Ok(resp) => resp.encode_to_vec(),
-                                Err(_) => Service::error_reply(Some(op), &ServiceError::internal("the fit worker went away")),
-                            },
-                            _ = stop.wait_for(|s| *s) => Service::error_reply(
-                                Some(op),
-                                &ServiceError::internal("hotgpd is shutting down; the fit was abandoned"),
-                            ),
-                        }
-                    }
-                },
-                _ => {
-                    let svc = Arc::clone(&service);
-                    let name = model.clone();
-                    match tokio::task::spawn_blocking(move || svc.handle_sync(op, &name, &payload)).await {
-                        Ok(bytes) => bytes,
-                        Err(e) => {
-                            Service::error_reply(Some(op), &ServiceError::internal(format!("handler failed: {e}")))
-                        }
-                    }
+    };
+    let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let reply = match op {
+        // Queueing takes the model registry's lock, which a create may hold across
+        // an fsync: do it on a blocking thread, then wait for the fit here.
+        Op::Fit => match spawn_fit(&service, &model, payload).await {
+            Err(bytes) => bytes,
+            Ok(rx) => {
+                tokio::select! {
+                    r = rx => match r {
+                        Ok(resp) => resp.encode_to_vec(),
+                        Err(_) => Service::error_reply(Some(op), &ServiceError::internal("the fit worker went away")),
+                    },
+                    _ = stop.wait_for(|s| *s) => Service::error_reply(
+                        Some(op),
+                        &ServiceError::internal("hotgpd is shutting down; the fit was abandoned"),
+                    ),
                 }
+            }
+        },
+        _ => {
+            let svc = Arc::clone(&service);
+            match tokio::task::spawn_blocking(move || svc.handle_sync(op, &model, &payload)).await {
+                Ok(bytes) => bytes,
+                Err(e) => Service::error_reply(Some(op), &ServiceError::internal(format!("handler failed: {e}"))),
             }
         }
     };
-    log_outcome(op, &key, &reply);
+    send(&query, &key, op, reply).await;
+}
+
+async fn send(query: &Query, key: &str, op: Op, reply: Vec<u8>) {
+    log_outcome(op, key, &reply);
     if let Err(e) = query.reply(query.key_expr().clone(), reply.clone()).await {
         // A wildcard query key cannot carry a reply sample; an error reply always can.
         tracing::debug!(%key, "reply failed ({e}); sending it as an error reply");

@@ -98,6 +98,11 @@ async fn serves_over_loopback_and_shuts_down() {
     assert_eq!(replies.len(), 1);
     assert_eq!(status_code(replies[0].as_ref().unwrap()), Some(ErrorCode::BadKey));
 
+    // An unknown operation is answered by the catch-all queryable.
+    let replies = get(&client, "hotgp/m/explode", Vec::new()).await;
+    assert_eq!(replies.len(), 1);
+    assert_eq!(status_code(replies[0].as_ref().unwrap()), Some(ErrorCode::BadKey));
+
     // A wildcard query still gets exactly one reply (as an error reply: a reply sample
     // cannot carry a wildcard key).
     let replies = get(&client, "hotgp/*/status", Vec::new()).await;
