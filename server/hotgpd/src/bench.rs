@@ -15,6 +15,8 @@ use crate::service::Service;
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.n > 0 && args.reps > 0, "--n and --reps must be at least 1");
+    let db = args.data_dir.join(crate::storage::DB_FILE);
+    anyhow::ensure!(db.exists(), "{} does not exist", db.display());
     let service =
         Service::open(&args.data_dir, usize::MAX).with_context(|| format!("opening {}", args.data_dir.display()))?;
     let model = service

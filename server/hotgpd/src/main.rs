@@ -50,7 +50,7 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         .enable_all()
         .thread_name("hotgpd")
         .build()?;
-    runtime.block_on(async {
+    let served = runtime.block_on(async {
         let data_dir = settings.data_dir.clone();
         let max_batch = settings.max_batch;
         // Restoring reads every model's data and snapshot from disk: blocking work.
@@ -80,7 +80,10 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         drop(service);
         tracing::info!("stopped");
         anyhow::Ok(())
-    })
+    });
+    // Handlers have been drained by `run`; do not wait on anything left behind.
+    runtime.shutdown_timeout(std::time::Duration::from_secs(5));
+    served
 }
 
 /// Resolves on SIGINT or SIGTERM.
