@@ -677,14 +677,17 @@ impl Service {
 
     /// Runs fits for `model` until no request waits.
     fn fit_worker(&self, model: &Model) {
+        let Some(mut waiters) = lock(&model.fits).next_batch() else {
+            return;
+        };
         loop {
-            let Some(waiters) = lock(&model.fits).next_batch() else {
-                return;
-            };
             let started = Instant::now();
             let from_scratch = waiters.iter().any(|w| w.from_scratch);
             let outcome = guarded("fit", || self.fit_once(model, from_scratch));
             let version = model.version();
+            // Take the next batch (or clear `fitting`) before replying, so a client that
+            // asks for status right after its reply never sees this finished fit running.
+            let next = lock(&model.fits).next_batch();
             for w in waiters {
                 let result = match &outcome {
                     Ok(r) => {
@@ -699,6 +702,10 @@ impl Service {
                     version,
                     result: Some(result),
                 });
+            }
+            match next {
+                Some(batch) => waiters = batch,
+                None => return,
             }
         }
     }

@@ -538,6 +538,11 @@ fn waiting_fit_requests_are_coalesced() {
         "four requests, at most two fits"
     );
     assert!(!status(&svc, "m").unwrap().fitting);
+    // Right after a fit's reply, status no longer says fitting (no race with the worker).
+    for _ in 0..5 {
+        fit(&svc, "m", false);
+        assert!(!status(&svc, "m").unwrap().fitting);
+    }
     // A rollout while a fit runs is served at once by a complete version.
     let prev = status(&svc, "m").unwrap().version;
     let rx = svc.fit("m", &req).unwrap();
