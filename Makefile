@@ -5,9 +5,9 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo test test-rust test-python lint bench bench-service quality clean
+.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service quality clean
 
-$(STAMP): requirements-dev.txt clients/pyproject.toml
+$(STAMP): requirements-dev.txt clients/requirements-tasks.txt clients/pyproject.toml
 	python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements-dev.txt
@@ -18,9 +18,13 @@ setup: $(STAMP) build
 build:
 	$(CARGO) build --release --workspace
 
-# Main job (until the training loop lands): fit the model on a synthetic task and show
-# what each rollout rule does.
+# Main job: start hotgpd on the loopback default, train HOT-GP on sparse Reacher for a
+# short budget, end with the learning curve (runs/demo/learning_curve.png) and a summary.
 demo: setup
+	$(PY) -m hotgp demo
+
+# The model library alone: fit on a synthetic task and show what each rollout rule does.
+model-demo: setup
 	./target/release/hotgp-tool demo
 
 lint: $(STAMP)

@@ -6,6 +6,7 @@ and out; ``hotgp.server.Hotgpd`` runs a server as a child process.
 
 from hotgp.client import Client, FitReport, PushResult, Rollout, Status
 from hotgp.errors import HotGpError, NoServerError, ServerReplyError
+from hotgp.model_env import ModelEnv
 from hotgp.rules import RULES, Rule
 
 __all__ = [
@@ -13,6 +14,7 @@ __all__ = [
     "Client",
     "FitReport",
     "HotGpError",
+    "ModelEnv",
     "NoServerError",
     "PushResult",
     "Rollout",
