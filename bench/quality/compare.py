@@ -11,7 +11,15 @@ same training set and scored on the same held-out set:
 
 Metrics (targets y = [s' - s, r], raw units):
 * ``nll``: mean over points of -log N(y | mu, Sigma) with the full T x T Sigma;
-* ``cov50``/``cov90``: share of (point, output) pairs with |y - mu| <= z sqrt(Sigma_tt);
+* ``cov50``/``cov90``: share of (point, output) pairs with |y - mu| <= z sqrt(Sigma_tt),
+  over the outputs whose held-out targets are not constant. Outputs that never change
+  (Reacher-v5's target position: its two state-change components are exactly 0) are
+  covered by any interval with a positive width, so counting them would pull 50%
+  coverage up by a fixed amount (2 of 11 outputs on Reacher) whatever the model does;
+  they are dropped from coverage and listed as ``constant_outputs`` (NLL and the shift
+  metric keep every output). ``mcov50``/``mcov90`` (reported, not a target) are the
+  joint analogue: share of points whose squared Mahalanobis distance under the full
+  Sigma (non-constant outputs) is within the chi-square quantile;
 * optimistic state shift at q_lo = 0.5: model shift_j = mean_n Sigma_{s_j r} / Sigma_rr *
   sigma_r * phi(0) / 0.5; empirical shift_j = mean of (y_sj - mu_sj) over held-out points
   with y_r - mu_r > 0; both over the state-residual RMSE of dim j. Reported: the norm
@@ -44,7 +52,7 @@ import collect
 import gpytorch_skilled
 import numpy as np
 import torch
-from scipy.stats import norm
+from scipy.stats import chi2, norm
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
@@ -94,10 +102,27 @@ def gaussian_nll(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray
     return 0.5 * ((sol**2).sum(1) + logdet + y.shape[1] * math.log(2.0 * math.pi))
 
 
+def varying_outputs(y: np.ndarray) -> np.ndarray:
+    """Indices of outputs whose held-out targets are not (numerically) constant."""
+    spread = np.ptp(y, axis=0)
+    return np.flatnonzero(spread > 1e-9 * np.maximum(1.0, np.abs(y).max(0)))
+
+
 def coverage(y: np.ndarray, mean: np.ndarray, cov: np.ndarray, level: float) -> float:
+    """Marginal interval coverage over (point, output) pairs of the varying outputs."""
+    keep = varying_outputs(y)
     z = float(norm.ppf(0.5 + level / 2.0))
-    sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
-    return float((np.abs(y - mean) <= z * sd).mean())
+    sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))[:, keep]
+    return float((np.abs(y - mean)[:, keep] <= z * sd).mean())
+
+
+def joint_coverage(y: np.ndarray, mean: np.ndarray, cov: np.ndarray, level: float) -> float:
+    """Share of points inside the full-covariance ellipsoid of the varying outputs."""
+    keep = varying_outputs(y)
+    sub = cov[:, keep][:, :, keep]
+    chol = np.linalg.cholesky(sub)
+    sol = np.linalg.solve(chol, (y - mean)[:, keep][..., None])[..., 0]
+    return float(((sol**2).sum(1) <= chi2.ppf(level, len(keep))).mean())
 
 
 def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
@@ -167,6 +192,8 @@ def evaluate(y: np.ndarray, pred: Prediction) -> dict[str, Any]:
     }
     for level in COVERAGE_LEVELS:
         metrics[f"cov{round(100 * level)}"] = coverage(y, pred.mean, pred.cov, level)
+        metrics[f"mcov{round(100 * level)}"] = joint_coverage(y, pred.mean, pred.cov, level)
+    metrics["constant_outputs"] = sorted(set(range(y.shape[1])) - set(varying_outputs(y).tolist()))
     metrics["shift"] = optimistic_shift(y, pred.mean, pred.cov)
     metrics["reward_state_corr"] = reward_state_correlations(y, pred.mean, pred.cov)
     metrics["extra"] = pred.extra
@@ -211,14 +238,18 @@ def fit_gpytorch(
 
 
 def fit_rust(
-    train: dict[str, np.ndarray], test: dict[str, np.ndarray], seed: int, tool: Path
+    train: dict[str, np.ndarray],
+    test: dict[str, np.ndarray],
+    seed: int,
+    tool: Path,
+    config: dict[str, Any] | None = None,
 ) -> tuple[Prediction, Prediction]:
     """Run ``hotgp-tool fit-predict``; returns (full model, its NN's own diagonal head)."""
     request = {
         "train": {k: train[k].tolist() for k in ("states", "actions", "next_states", "rewards")},
         "test": {k: test[k].tolist() for k in ("states", "actions")},
         "seed": seed,
-        "config": {},
+        "config": config or {},
     }
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "in.json", Path(tmp) / "out.json"
@@ -279,10 +310,10 @@ def pass_fail(res: dict[str, dict[str, Any]]) -> dict[str, bool]:
 def markdown(results: dict[str, Any]) -> str:
     lines = [
         (
-            "| task | model | NLL/pt | RMSE | cov50 | cov90 | shift ‖m‖/‖e‖ | cos "
+            "| task | model | NLL/pt | RMSE | cov50 | cov90 | joint cov50/90 | shift ‖m‖/‖e‖ | cos "
             "| median ratio (sig dims) | max\\|corr\\| pred / emp | fit s | fit ratio vs GPyTorch |"
         ),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, res in results["tasks"].items():
         gp_time = res["models"]["gpytorch"]["fit_seconds"]
@@ -296,6 +327,7 @@ def markdown(results: dict[str, Any]) -> str:
                 f"{m['rmse']:.3f}",
                 f"{m['cov50']:.3f}",
                 f"{m['cov90']:.3f}",
+                f"{m['mcov50']:.2f} / {m['mcov90']:.2f}",
                 f"{sh['norm_ratio']:.2f}",
                 f"{sh['cosine']:.2f}",
                 f"{sh['median_ratio_significant']:.2f} ({sh['n_significant']})",
@@ -308,8 +340,13 @@ def markdown(results: dict[str, Any]) -> str:
     lines.append(
         "nn-head: the GPyTorch model's NN mean with its own variance head (fit s = NN only); "
         "rust-nn-head: the same for the Rust model's NN (fit s = whole Rust fit). "
-        "Their shift is 0 by construction (diagonal). Fit s of rust/gpytorch = NN + GP."
+        "Their shift is 0 by construction (diagonal). Fit s of rust/gpytorch = NN + GP. "
+        "cov50/cov90 leave out outputs constant on the held-out set (see the module doc)."
     )
+    for task, res in results["tasks"].items():
+        const = next(iter(res["models"].values()), {}).get("constant_outputs", [])
+        if const:
+            lines.append(f"- {task}: constant outputs left out of coverage: {const}")
     for task, res in results["tasks"].items():
         if "pass_fail" in res:
             items = ", ".join(
@@ -374,6 +411,8 @@ def run_task(task: str, args: argparse.Namespace, gp_epochs: int, tool_sha: str 
     common = {"seed": args.seed, "data_seed": args.data_seed}
     if not args.skip_rust:
         key = {**common, "rust_tool_sha256": tool_sha}
+        if args.rust_config:
+            key["rust_config"] = args.rust_config
         cached = load_part(args.out_dir, task, "rust", key) if args.resume else None
         if cached is not None:
             print(f"[{task}] Rust model: reusing cached fit", flush=True)
@@ -382,7 +421,7 @@ def run_task(task: str, args: argparse.Namespace, gp_epochs: int, tool_sha: str 
             try:
                 print(f"[{task}] fitting Rust model ...", flush=True)
                 load = os.getloadavg()[0]
-                rust, rust_head = fit_rust(train, test, args.seed, args.tool)
+                rust, rust_head = fit_rust(train, test, args.seed, args.tool, args.rust_config)
                 rust.extra["load_average_1min_before"] = load
                 preds["rust"], preds["rust-nn-head"] = rust, rust_head
                 save_part(
@@ -441,6 +480,12 @@ def main() -> None:
         help="reuse cached fits in --out-dir with the same settings (Rust: same binary hash)",
     )
     parser.add_argument("--tool", type=Path, default=RUST_TOOL)
+    parser.add_argument(
+        "--rust-config",
+        type=json.loads,
+        default=None,
+        help='JSON ModelConfig overrides for the Rust model, e.g. \'{"gp": {"max_iters": 200}}\'',
+    )
     parser.add_argument("--out-dir", type=Path, default=OUT_DIR, help="where results go")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     args = parser.parse_args()
@@ -461,6 +506,7 @@ def main() -> None:
             "torch_threads": args.threads,
             "q_lo": Q_LO,
             "rust_tool_sha256": tool_sha,
+            "rust_config": args.rust_config,
         },
         "tasks": {},
     }

@@ -56,12 +56,21 @@ pub enum ResidualScaling {
     /// Divide each residual by the NN variance head's standard deviation at its input, so
     /// the GP's homoscedastic likelihood sees roughly homoscedastic data; predictions are
     /// scaled back per input (heteroscedastic noise with the GP's cross-output structure).
-    /// Measured on Reacher-v5 (5000/1000): held-out NLL −37.8 vs −38.9 without, same
-    /// coverage, so it is not the default yet.
     NnStd,
     /// Use the residuals as they are (the reference).
-    #[default]
     None,
+    /// Per output, `NnStd` where it makes the GP's residuals better described, else
+    /// `None`: output `j` is scaled when the diagonal-Gaussian profile log-likelihood of
+    /// its residuals rises by more than `auto_scaling_min_gain` nats per point,
+    /// $\tfrac12[\ln\overline{e_j^2} - \overline{\ln u_j^2} - \ln\overline{(e_j/u_j)^2}]$
+    /// ($u$: the NN head's standard deviation). Those are the residuals the GP is fit to,
+    /// out-of-fold for the NN, so the test judges the variance head on points it did not
+    /// train on. Measured (bench/quality, 300 GP epochs): scaling every output took
+    /// HalfCheetah-v5's held-out NLL from −7.6 to −10.3 and its 50% coverage from 0.59 to
+    /// 0.52, but Reacher-v5's NLL from −41.8 to −39.2, where the head's standard deviation
+    /// barely tracks the size of the errors (rank correlation 0.05–0.2, vs ~0.4).
+    #[default]
+    Auto,
 }
 
 /// Everything that configures a model. Unknown keys are rejected.
@@ -82,6 +91,8 @@ pub struct ModelConfig {
     pub residual_scaling: ResidualScaling,
     /// Residuals the GP is fit to per refit (random subsample).
     pub gp_subsample: usize,
+    /// Least gain (nats per point) for [`ResidualScaling::Auto`] to scale an output.
+    pub auto_scaling_min_gain: f64,
     /// Seed of every random choice in fitting (splits, init, minibatches).
     pub seed: u64,
 }
@@ -94,8 +105,9 @@ impl Default for ModelConfig {
             gp: GpConfig::default(),
             ensemble: EnsembleConfig::default(),
             residuals: ResidualSource::HeldOut,
-            residual_scaling: ResidualScaling::None,
+            residual_scaling: ResidualScaling::Auto,
             gp_subsample: 1000,
+            auto_scaling_min_gain: 0.1,
             seed: 0,
         }
     }
@@ -146,6 +158,13 @@ pub struct FitReport {
     pub mean: MeanReport,
     /// The GP stage (GP kind only).
     pub gp: Option<GpFitReport>,
+    /// Outputs whose GP residuals were scaled by the NN head's standard deviation.
+    #[serde(default)]
+    pub scaled_outputs: Vec<bool>,
+    /// Per output, the log-likelihood gain per point that scaling would bring (what
+    /// [`ResidualScaling::Auto`] compares with its threshold).
+    #[serde(default)]
+    pub scaling_gains: Vec<f64>,
     /// Seconds in the NN stage.
     pub seconds_mean: f64,
     /// Seconds in the GP stage.
@@ -188,6 +207,8 @@ pub(crate) struct Normalizers {
     pub target: Normalizer,
     /// Residual shift/scale in NN (normalized-target) units (GP kind).
     pub residual: Normalizer,
+    /// Outputs whose residuals are divided by the NN head's standard deviation.
+    pub scaled_outputs: Vec<bool>,
 }
 
 /// A HOT-GP model: fit it on transitions, then predict and roll out.
@@ -287,6 +308,7 @@ impl HotGpModel {
                 input,
                 target,
                 residual: Normalizer::identity(self.dims.output()),
+                scaled_outputs: vec![false; self.dims.output()],
             });
             self.version += 1;
             let report = FitReport {
@@ -296,6 +318,8 @@ impl HotGpModel {
                 num_val: val.len(),
                 mean: MeanReport::Ensemble(rep),
                 gp: None,
+                scaled_outputs: vec![false; self.dims.output()],
+                scaling_gains: Vec::new(),
                 seconds_mean,
                 seconds_gp: 0.0,
                 seconds: started.elapsed().as_secs_f64(),
@@ -315,9 +339,18 @@ impl HotGpModel {
         pick.truncate(self.config.gp_subsample.max(2));
         let xs = Mat::<f64>::from_fn(pick.len(), x.ncols(), |i, j| x[(pick[i], j)]);
         let (nn_mean, nn_lv) = self.nn.predict(xs.as_ref())?;
-        let scaling = self.config.residual_scaling;
+        let raw_e = Mat::<f64>::from_fn(pick.len(), y.ncols(), |i, j| y[(pick[i], j)] - nn_mean[(i, j)]);
+        let scaling_gains: Vec<f64> = (0..y.ncols())
+            .map(|j| scaling_gain((0..pick.len()).map(|i| (raw_e[(i, j)], nn_lv[(i, j)]))))
+            .collect();
+        let scaled_outputs = choose_scaling(
+            self.config.residual_scaling,
+            raw_e.as_ref(),
+            nn_lv.as_ref(),
+            self.config.auto_scaling_min_gain,
+        );
         let e = Mat::<f64>::from_fn(pick.len(), y.ncols(), |i, j| {
-            (y[(pick[i], j)] - nn_mean[(i, j)]) / residual_unit(scaling, nn_lv[(i, j)])
+            raw_e[(i, j)] / residual_unit(scaled_outputs[j], nn_lv[(i, j)])
         });
         let residual = Normalizer::fit(e.as_ref());
         let en = residual.apply(e.as_ref());
@@ -328,6 +361,7 @@ impl HotGpModel {
             input,
             target,
             residual,
+            scaled_outputs,
         });
         self.version += 1;
         let report = FitReport {
@@ -337,6 +371,8 @@ impl HotGpModel {
             num_val: val.len(),
             mean: MeanReport::Mlp(nn_report),
             gp: Some(gp_report),
+            scaled_outputs: self.norm.as_ref().map(|n| n.scaled_outputs.clone()).unwrap_or_default(),
+            scaling_gains,
             seconds_mean,
             seconds_gp,
             seconds: started.elapsed().as_secs_f64(),
@@ -402,7 +438,7 @@ impl HotGpModel {
         let mut p = predictor.predict(x.as_ref());
         let (nn, lv) = self.nn.predict(x.as_ref())?;
         let unit = Mat::<f64>::from_fn(lv.nrows(), lv.ncols(), |i, j| {
-            residual_unit(self.config.residual_scaling, lv[(i, j)])
+            residual_unit(norm.scaled_outputs.get(j).copied().unwrap_or(false), lv[(i, j)])
         });
         to_raw(&mut p, &norm.target, Some((&nn, &unit)), &norm.residual);
         if p.mean.iter().chain(&p.cov).any(|v| !v.is_finite()) {
@@ -467,12 +503,44 @@ impl HotGpModel {
 }
 
 /// The unit a residual is measured in at an input: the NN head's standard deviation there
-/// (or 1 without scaling).
-fn residual_unit(scaling: ResidualScaling, logvar: f64) -> f64 {
-    match scaling {
-        ResidualScaling::NnStd => (0.5 * logvar).exp(),
-        ResidualScaling::None => 1.0,
+/// (or 1 for an output that is not scaled).
+fn residual_unit(scaled: bool, logvar: f64) -> f64 {
+    if scaled {
+        (0.5 * logvar).exp()
+    } else {
+        1.0
     }
+}
+
+/// Which outputs' residuals `e` (`n × T`, normalized units) are divided by the NN head's
+/// standard deviation (log-variances `lv`), per [`ResidualScaling`].
+fn choose_scaling(scaling: ResidualScaling, e: MatRef<'_, f64>, lv: MatRef<'_, f64>, min_gain: f64) -> Vec<bool> {
+    let (n, t) = (e.nrows(), e.ncols());
+    match scaling {
+        ResidualScaling::NnStd => vec![true; t],
+        ResidualScaling::None => vec![false; t],
+        ResidualScaling::Auto => (0..t)
+            .map(|j| scaling_gain((0..n).map(|i| (e[(i, j)], lv[(i, j)]))) > min_gain)
+            .collect(),
+    }
+}
+
+/// Gain in mean log-likelihood per point from modelling residuals `e_i` as
+/// `N(0, σ² u_i²)` (`ln u_i² = lv_i`) instead of `N(0, σ²)`, each `σ²` at its maximum:
+/// $\tfrac12[\ln\overline{e^2} - \overline{\ln u^2} - \ln\overline{(e/u)^2}]$.
+/// Zero when the residuals are all 0 (nothing to scale).
+fn scaling_gain(pairs: impl Iterator<Item = (f64, f64)>) -> f64 {
+    let (mut k, mut e2, mut lv_sum, mut z2) = (0.0, 0.0, 0.0, 0.0);
+    for (e, lv) in pairs {
+        k += 1.0;
+        e2 += e * e;
+        lv_sum += lv;
+        z2 += e * e * (-lv).exp();
+    }
+    if k == 0.0 || e2 <= 0.0 || z2 <= 0.0 {
+        return 0.0;
+    }
+    0.5 * ((e2 / k).ln() - lv_sum / k - (z2 / k).ln())
 }
 
 /// Map a prediction in normalized residual units to raw target units (see module docs).
@@ -495,5 +563,35 @@ fn to_raw(p: &mut Prediction, target: &Normalizer, nn: Option<(&Mat<f64>, &Mat<f
                 c[a * t + b] *= scale[a] * scale[b];
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod scaling_tests {
+    use super::*;
+    use rand::Rng;
+
+    /// Residuals whose spread follows `u` gain clearly; a constant `u` gains
+    /// exactly 0; unrelated `u` loses (negative gain), so Auto leaves such outputs alone.
+    #[test]
+    fn scaling_gain_rewards_only_a_variance_head_that_tracks_the_errors() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let n = 4000;
+        let lv: Vec<f64> = (0..n).map(|_| 3.0 * (rng.random::<f64>() - 0.5)).collect();
+        let z: Vec<f64> = (0..n)
+            .map(|_| rng.sample::<f64, _>(rand_distr::StandardNormal))
+            .collect();
+        let tracked = scaling_gain(z.iter().zip(&lv).map(|(z, l)| (z * (0.5 * l).exp(), *l)));
+        let constant = scaling_gain(z.iter().map(|z| (*z, 0.7)));
+        let unrelated = scaling_gain(z.iter().zip(&lv).map(|(z, l)| (*z, *l)));
+        assert!(tracked > 0.1, "tracked {tracked}");
+        assert!(constant.abs() < 1e-12, "constant {constant}");
+        assert!(unrelated < 0.0, "unrelated {unrelated}");
+        let e = Mat::<f64>::from_fn(n, 2, |i, j| if j == 0 { z[i] * (0.5 * lv[i]).exp() } else { z[i] });
+        let l = Mat::<f64>::from_fn(n, 2, |i, _| lv[i]);
+        assert_eq!(
+            choose_scaling(ResidualScaling::Auto, e.as_ref(), l.as_ref(), 0.1),
+            vec![true, false]
+        );
     }
 }

@@ -71,9 +71,50 @@ impl Positive {
     }
 }
 
+/// A log transform for positive parameters: `value = exp(raw)`.
+///
+/// For kernel lengthscales and scales. Adam moves each raw coordinate by about `lr` per
+/// step, so under softplus (≈ identity above 1) a lengthscale that has to grow from its
+/// initial √D ≈ 4 to ≈ 15 (Reacher-v5, HalfCheetah-v5) needs over a thousand steps at
+/// lr 0.01; in log space that is a move of ≈ 1.3, and every step is a relative change.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LogPositive;
+
+impl LogPositive {
+    /// Constrained value of `raw` (clamped away from 0 and ∞ so kernels stay finite).
+    #[inline]
+    pub fn value(&self, raw: f64) -> f64 {
+        raw.clamp(-700.0, 700.0).exp()
+    }
+
+    /// Raw value whose constrained value is `value` (> 0; tiny values are clamped).
+    #[inline]
+    pub fn raw(&self, value: f64) -> f64 {
+        value.max(1e-300).ln()
+    }
+
+    /// `d value / d raw`.
+    #[inline]
+    pub fn grad(&self, raw: f64) -> f64 {
+        self.value(raw)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn log_positive_round_trips_and_derivative_matches_finite_difference() {
+        let p = LogPositive;
+        for &v in &[1e-3, 0.1, 1.0, 7.0, 45.0] {
+            let r = p.raw(v);
+            assert!((p.value(r) - v).abs() <= 1e-12 * v, "v={v}");
+            let h = 1e-6;
+            let fd = (p.value(r + h) - p.value(r - h)) / (2.0 * h);
+            assert!((fd - p.grad(r)).abs() < 1e-7 * v.max(1.0), "v={v}");
+        }
+    }
 
     #[test]
     fn raw_round_trips_and_derivative_matches_finite_difference() {

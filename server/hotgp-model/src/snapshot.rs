@@ -1,12 +1,12 @@
 //! Model snapshots: everything needed to resume serving and warm-started fitting.
 //!
-//! # Format (version 1)
+//! # Format (version 2)
 //!
 //! ```text
 //! bytes 0..8    magic  b"HOTGPSNP"
-//! bytes 8..12   format version, u32 little-endian (currently 1)
+//! bytes 8..12   format version, u32 little-endian (currently 2)
 //! bytes 12..    postcard encoding (https://postcard.jamesmunns.com, wire format 1.0)
-//!               of `SnapshotV1`: dims, config, model version, normalizers, NN weights
+//!               of `Snapshot`: dims, config, model version, normalizers, NN weights
 //!               and Adam moments, ensemble members, GP flat parameters (layout in
 //!               `lmc::Layout`) and GP Adam state, last fit report
 //! ```
@@ -14,6 +14,11 @@
 //! f64 values are stored as their 8 little-endian bytes, so a round trip reproduces
 //! predictions bit for bit. A reader rejects a wrong magic, an unknown version and
 //! trailing bytes with [`ModelError::Snapshot`].
+//!
+//! Versions: 1 stored kernel scales and lengthscales through softplus (2: log), had no
+//! GP optimizer settings in `GpConfig` and no evaluation counts in
+//! the GP fit report; postcard is not self-describing, so those fields changed the
+//! layout and version-1 snapshots are rejected (none were deployed).
 
 use serde::{Deserialize, Serialize};
 
@@ -24,10 +29,10 @@ use crate::optim::Adam;
 use crate::ModelError;
 
 const MAGIC: &[u8; 8] = b"HOTGPSNP";
-const FORMAT_VERSION: u32 = 1;
+const FORMAT_VERSION: u32 = 2;
 
 #[derive(Serialize, Deserialize)]
-struct SnapshotV1 {
+struct Snapshot {
     dims: Dims,
     config: ModelConfig,
     version: u64,
@@ -42,7 +47,7 @@ struct SnapshotV1 {
 impl HotGpModel {
     /// Encode the model (see the module docs for the format).
     pub fn to_bytes(&self) -> Result<Vec<u8>, ModelError> {
-        let snap = SnapshotV1 {
+        let snap = Snapshot {
             dims: self.dims,
             config: self.config.clone(),
             version: self.version,
@@ -72,7 +77,7 @@ impl HotGpModel {
         if format != FORMAT_VERSION {
             return Err(ModelError::Snapshot(format!("unsupported snapshot format {format}")));
         }
-        let (snap, rest): (SnapshotV1, &[u8]) =
+        let (snap, rest): (Snapshot, &[u8]) =
             postcard::take_from_bytes(&bytes[12..]).map_err(|e| ModelError::Snapshot(e.to_string()))?;
         if !rest.is_empty() {
             return Err(ModelError::Snapshot(format!("{} trailing bytes", rest.len())));

@@ -9,11 +9,11 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{elbo, GpConfig, GpParams, GpPredictor, Jitter, Layout, Mixer, VariationalUpdate};
+use super::{elbo, GpConfig, GpOptimizer, GpParams, GpPredictor, Jitter, Layout, Mixer, VariationalUpdate};
 use crate::kernel::Matern52;
 use crate::likelihood::Noise;
 use crate::linalg::{cholesky_jittered, gemm, solve_lower, solve_lower_transpose};
-use crate::optim::Adam;
+use crate::optim::{dot, Adam, Lbfgs};
 use crate::variational::Latent;
 use crate::ModelError;
 
@@ -42,6 +42,13 @@ pub struct GpFitReport {
     pub outputscales: Vec<f64>,
     /// Geometric-mean lengthscale per latent.
     pub mean_lengthscales: Vec<f64>,
+    /// Objective evaluations (L-BFGS: line-search trials included; Adam: minibatch steps).
+    #[serde(default)]
+    pub evaluations: usize,
+    /// Conjugate-gradient iterations spent solving for the optimal variational means
+    /// (L-BFGS with closed-form `q(v)`), summed over evaluations.
+    #[serde(default)]
+    pub cg_iterations: usize,
 }
 
 /// The residual GP with its optimizer state, persistent across refits (warm start).
@@ -131,36 +138,49 @@ impl ResidualGp {
             ..Default::default()
         };
         let bs = cfg.batch_size.max(1);
-        for epoch in 0..cfg.max_epochs.max(1) {
+        let epochs = match cfg.optimizer {
+            GpOptimizer::Lbfgs => 0,
+            GpOptimizer::Adam => cfg.max_epochs.max(1),
+        };
+        if cfg.optimizer == GpOptimizer::Lbfgs {
+            fit_lbfgs(cfg, params, x, y, jitter, &mask, &mut report)?;
+        }
+        let lr0 = cfg.lr;
+        for epoch in 0..epochs {
+            adam.lr = lr_at(lr0, cfg.lr_final_fraction, epoch, epochs);
             if cfg.variational_update == VariationalUpdate::ClosedForm {
                 closed_form_sweep(params, x, y, num_data, jitter)?;
             }
-            let value = elbo(params, x, y, num_data, jitter, None)?;
-            report.jitter = report.jitter.max(value.jitter);
-            report.elbo_history.push(value.elbo);
-            report.epochs = epoch + 1;
-            let h = &report.elbo_history;
-            if h.len() > cfg.window
-                && h.len() >= cfg.min_epochs
-                && h[h.len() - 1] - h[h.len() - 1 - cfg.window] < cfg.tol
-            {
-                report.converged = true;
-                break;
-            }
+            // The epoch's ELBO is the average of its minibatch ELBOs (each point once),
+            // which the gradient steps compute anyway: a separate full-data pass per
+            // epoch cost about a fifth of the fit.
             order.shuffle(rng);
+            let (mut sum, mut kl) = (0.0, 0.0);
             for chunk in order.chunks(bs) {
                 let xb = Mat::<f64>::from_fn(chunk.len(), d, |i, k| x[(chunk[i], k)]);
                 let yb = Mat::<f64>::from_fn(chunk.len(), t, |i, k| y[(chunk[i], k)]);
-                elbo(params, xb.as_ref(), yb.as_ref(), num_data, jitter, Some(&mut grad))?;
+                let v = elbo(params, xb.as_ref(), yb.as_ref(), num_data, jitter, Some(&mut grad))?;
+                report.jitter = report.jitter.max(v.jitter);
+                sum += v.expected_log_lik * chunk.len() as f64;
+                kl = v.kl;
                 for (g, &keep) in grad.iter_mut().zip(&mask) {
                     if !keep || !g.is_finite() {
                         *g = 0.0;
                     }
                 }
                 adam.step(&mut params.flat, &grad);
+                report.evaluations += 1;
+            }
+            report.elbo_history.push(sum / n as f64 - kl / num_data);
+            report.epochs = epoch + 1;
+            if window_converged(&report.elbo_history, cfg.window, cfg.tol) && report.epochs >= cfg.min_epochs {
+                report.converged = true;
+                break;
             }
         }
-        if cfg.variational_update == VariationalUpdate::ClosedForm {
+        // The L-BFGS path leaves q(v) at its joint optimum already; a Gauss–Seidel sweep
+        // there could only move it off (the sweep is one step of the same ascent).
+        if cfg.variational_update == VariationalUpdate::ClosedForm && cfg.optimizer == GpOptimizer::Adam {
             closed_form_sweep(params, x, y, num_data, jitter)?;
         }
         let value = elbo(params, x, y, num_data, jitter, None)?;
@@ -179,7 +199,291 @@ impl ResidualGp {
     }
 }
 
-/// Which flat entries Adam may move.
+/// Full-batch L-BFGS on the hyperparameters (kernel, inducing inputs, mixing, noise).
+///
+/// With closed-form `q(v)` the objective is the profile ELBO
+/// $F(\theta) = \max_v \mathcal L(\theta, v)$, evaluated by solving for the optimal `q(v)`
+/// ([`variational_optimum`]) before each ELBO; by the envelope theorem its gradient is
+/// the partial gradient $\partial\mathcal L/\partial\theta$ at that optimum, which
+/// [`elbo`] gives. Being deterministic and smooth, $F$ suits a quasi-Newton method: it
+/// converges in a few hundred evaluations where minibatch Adam needed thousands of steps
+/// and was still climbing (Reacher-v5, 1000 epochs). Without closed-form `q(v)` every
+/// parameter is optimized jointly.
+///
+/// Line search: backtracking with quadratic interpolation to the Armijo condition; a
+/// failed evaluation (non-PD matrix at a wild trial point) counts as an infinite loss and
+/// shortens the step. Stops when the ELBO per datum improved by less than `tol` over the
+/// last `window` iterations, when no step decreases the loss, or after `max_iters`.
+fn fit_lbfgs(
+    cfg: &GpConfig,
+    params: &mut GpParams,
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    jitter: Jitter,
+    mask: &[bool],
+    report: &mut GpFitReport,
+) -> Result<(), ModelError> {
+    let num_data = x.nrows() as f64;
+    let profile = cfg.variational_update == VariationalUpdate::ClosedForm;
+    let free: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
+    let mut full_grad = vec![0.0; params.flat.len()];
+    let mut cg_total = 0usize;
+    let mut eval = |params: &mut GpParams, theta: &[f64]| -> Result<(f64, Vec<f64>, f64), ModelError> {
+        for (&k, &v) in free.iter().zip(theta) {
+            params.flat[k] = v;
+        }
+        if profile {
+            cg_total += variational_optimum(params, x, y, num_data, jitter, cfg.cg_tol)?;
+        }
+        let value = elbo(params, x, y, num_data, jitter, Some(&mut full_grad))?;
+        let g: Vec<f64> = free.iter().map(|&k| full_grad[k]).collect();
+        if !value.elbo.is_finite() || g.iter().any(|v| !v.is_finite()) {
+            return Err(ModelError::NonFinite { what: "ELBO" });
+        }
+        Ok((-value.elbo, g, value.jitter))
+    };
+    let mut theta: Vec<f64> = free.iter().map(|&k| params.flat[k]).collect();
+    let (mut loss, mut grad, jit) = eval(params, &theta)?;
+    report.evaluations += 1;
+    report.jitter = report.jitter.max(jit);
+    report.elbo_history.push(-loss);
+    let mut accepted = params.flat.clone();
+    let mut opt = Lbfgs::new(cfg.lbfgs_memory);
+    for iter in 0..cfg.max_iters.max(1) {
+        let mut dir = opt.direction(&grad);
+        let mut slope = dot(&dir, &grad);
+        if !(slope < 0.0) {
+            opt.reset();
+            dir = grad.iter().map(|g| -g).collect();
+            slope = dot(&dir, &grad);
+        }
+        if slope == 0.0 {
+            report.converged = true;
+            break;
+        }
+        // Without curvature information the step's scale is unknown: move the largest
+        // coordinate by at most 0.1 (raw units: log-ish scales, z-scored inputs). Any
+        // step is capped so that no coordinate moves by more than `max_step`.
+        let dmax = dir.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        let mut step: f64 = if opt.is_empty() { 0.1 / dmax } else { 1.0 };
+        step = step.min(cfg.lbfgs_max_step / dmax);
+        let mut found = None;
+        for _ in 0..30 {
+            let trial: Vec<f64> = theta.iter().zip(&dir).map(|(t, d)| t + step * d).collect();
+            let res = eval(params, &trial);
+            report.evaluations += 1;
+            match res {
+                Ok((f, g, jit)) if f <= loss + 1e-4 * step * slope => {
+                    report.jitter = report.jitter.max(jit);
+                    found = Some((trial, f, g));
+                    break;
+                }
+                Ok((f, _, _)) if f.is_finite() => {
+                    // Minimizer of the quadratic through (0, loss, slope) and (step, f),
+                    // kept within [0.1, 0.5]·step.
+                    let q = -slope * step * step / (2.0 * (f - loss - slope * step));
+                    step = q.clamp(0.1 * step, 0.5 * step);
+                }
+                _ => step *= 0.2,
+            }
+        }
+        let Some((trial, f, g)) = found else {
+            if opt.is_empty() {
+                // Even a tiny steepest-descent step does not decrease the loss: converged
+                // to the precision of the objective.
+                report.converged = true;
+                break;
+            }
+            opt.reset();
+            continue;
+        };
+        let s: Vec<f64> = trial.iter().zip(&theta).map(|(a, b)| a - b).collect();
+        let yv: Vec<f64> = g.iter().zip(&grad).map(|(a, b)| a - b).collect();
+        opt.push(s, yv);
+        (theta, loss, grad) = (trial, f, g);
+        accepted.copy_from_slice(&params.flat);
+        report.elbo_history.push(-loss);
+        report.epochs = iter + 1;
+        if window_converged(&report.elbo_history, cfg.window, cfg.tol) && report.epochs >= cfg.min_epochs {
+            report.converged = true;
+            break;
+        }
+    }
+    // The last evaluation may have been a rejected trial: restore the accepted point
+    // (with its optimal q(v)).
+    params.flat.copy_from_slice(&accepted);
+    report.cg_iterations = cg_total;
+    Ok(())
+}
+
+/// Set every `q(v_q)` to the joint maximizer of the ELBO given the hyperparameters.
+///
+/// Latents are independent under `q`, so the ELBO separates in the covariances:
+/// $S_q = (I + \kappa_q W_q W_q^\top)^{-1}$ exactly, $\kappa_q = \tfrac Nn G_{qq}$,
+/// $G = A\Lambda A^\top$, $W_q = L_q^{-1}K_{Z_qX}$. The means couple through $G$: they
+/// solve $H m = b$ with $H_{qq'} = \delta_{qq'}I + \tfrac Nn G_{qq'} W_q W_{q'}^\top$ and
+/// $b_q = \tfrac Nn W_q Y\Lambda a_q$ (a `QM × QM` SPD system). It is solved by conjugate
+/// gradients, never forming `H` (a product costs two GEMVs per latent), preconditioned
+/// by its diagonal blocks (whose Cholesky factors give the `S_q` anyway) and started from
+/// the current means, which after a small hyperparameter step are nearly right.
+/// Returns the CG iterations used.
+fn variational_optimum(
+    params: &mut GpParams,
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    num_data: f64,
+    jitter: Jitter,
+    cg_tol: f64,
+) -> Result<usize, ModelError> {
+    use rayon::prelude::*;
+    let l = params.layout;
+    let (n, t, nq, m) = (x.nrows(), l.t, l.q, l.m);
+    let scale = num_data / n as f64;
+    let mut latents: Vec<Latent> = (0..nq).map(|q| params.latent(q)).collect();
+    let a = params.mix();
+    let sn = params.noise().covariance();
+    let chol = cholesky_jittered(sn.as_ref(), 0.0, 0.0)?;
+    let mut lam = Mat::<f64>::identity(t, t);
+    solve_lower(chol.l.as_ref(), &mut lam);
+    solve_lower_transpose(chol.l.as_ref(), &mut lam);
+    let mut al = Mat::<f64>::zeros(nq, t);
+    gemm(&mut al, false, a.as_ref(), lam.as_ref(), 1.0);
+    let mut g = Mat::<f64>::zeros(nq, nq);
+    gemm(&mut g, false, al.as_ref(), a.transpose(), 1.0);
+    let mut yla = Mat::<f64>::zeros(n, nq);
+    gemm(&mut yla, false, y, al.transpose(), 1.0);
+    // Per latent: W, the Cholesky of the diagonal block P_q, the factor of S_q = P_q⁻¹
+    // and b_q.
+    struct Block {
+        w: Mat<f64>,
+        p: Mat<f64>,
+        c: Mat<f64>,
+        b: Mat<f64>,
+    }
+    let blocks: Vec<Block> = latents
+        .par_iter()
+        .enumerate()
+        .map(|(q, lat)| -> Result<Block, ModelError> {
+            let (w, _) = lat.whiten(x, jitter.kzz, jitter.max)?;
+            let mut p = Mat::<f64>::identity(m, m);
+            gemm(&mut p, true, w.as_ref(), w.transpose(), scale * g[(q, q)]);
+            let pc = cholesky_jittered(p.as_ref(), 0.0, 0.0)?;
+            let mut s = Mat::<f64>::identity(m, m);
+            solve_lower(pc.l.as_ref(), &mut s);
+            solve_lower_transpose(pc.l.as_ref(), &mut s);
+            let c = cholesky_jittered(s.as_ref(), 0.0, 1e-10)?.l;
+            let mut b = Mat::<f64>::zeros(m, 1);
+            gemm(&mut b, false, w.as_ref(), yla.as_ref().subcols(q, 1), scale);
+            Ok(Block { w, p: pc.l, c, b })
+        })
+        .collect::<Result<_, _>>()?;
+    // H·v for v stored as M × Q (column q = latent q's block).
+    let apply_h = |v: &Mat<f64>| -> Mat<f64> {
+        let mut u = Mat::<f64>::zeros(n, nq);
+        for (q, blk) in blocks.iter().enumerate() {
+            let mut col = Mat::<f64>::zeros(n, 1);
+            gemm(&mut col, false, blk.w.transpose(), v.as_ref().subcols(q, 1), 1.0);
+            for i in 0..n {
+                u[(i, q)] = col[(i, 0)];
+            }
+        }
+        let mut ug = Mat::<f64>::zeros(n, nq);
+        gemm(&mut ug, false, u.as_ref(), g.as_ref(), scale);
+        let mut out = v.clone();
+        for (q, blk) in blocks.iter().enumerate() {
+            let mut col = Mat::<f64>::zeros(m, 1);
+            gemm(&mut col, false, blk.w.as_ref(), ug.as_ref().subcols(q, 1), 1.0);
+            for i in 0..m {
+                out[(i, q)] += col[(i, 0)];
+            }
+        }
+        out
+    };
+    let precondition = |r: &Mat<f64>| -> Mat<f64> {
+        let mut z = Mat::<f64>::zeros(m, nq);
+        for (q, blk) in blocks.iter().enumerate() {
+            let mut col = Mat::<f64>::from_fn(m, 1, |i, _| r[(i, q)]);
+            solve_lower(blk.p.as_ref(), &mut col);
+            solve_lower_transpose(blk.p.as_ref(), &mut col);
+            for i in 0..m {
+                z[(i, q)] = col[(i, 0)];
+            }
+        }
+        z
+    };
+    let inner = |a: &Mat<f64>, b: &Mat<f64>| -> f64 {
+        (0..nq)
+            .map(|q| (0..m).map(|i| a[(i, q)] * b[(i, q)]).sum::<f64>())
+            .sum()
+    };
+    let rhs = Mat::<f64>::from_fn(m, nq, |i, q| blocks[q].b[(i, 0)]);
+    let mut sol = Mat::<f64>::from_fn(m, nq, |i, q| latents[q].m[i]);
+    let hx = apply_h(&sol);
+    let mut r = Mat::<f64>::from_fn(m, nq, |i, q| rhs[(i, q)] - hx[(i, q)]);
+    let bnorm = inner(&rhs, &rhs).sqrt().max(f64::MIN_POSITIVE);
+    let mut z = precondition(&r);
+    let mut dirn = z.clone();
+    let mut rz = inner(&r, &z);
+    let mut iters = 0;
+    // QM iterations solve it exactly in exact arithmetic; the preconditioner makes a few
+    // dozen enough in practice.
+    for _ in 0..(nq * m).min(500) {
+        if inner(&r, &r).sqrt() <= cg_tol * bnorm {
+            break;
+        }
+        iters += 1;
+        let hp = apply_h(&dirn);
+        let alpha = rz / inner(&dirn, &hp);
+        for q in 0..nq {
+            for i in 0..m {
+                sol[(i, q)] += alpha * dirn[(i, q)];
+                r[(i, q)] -= alpha * hp[(i, q)];
+            }
+        }
+        z = precondition(&r);
+        let rz_new = inner(&r, &z);
+        let beta = rz_new / rz;
+        rz = rz_new;
+        for q in 0..nq {
+            for i in 0..m {
+                dirn[(i, q)] = z[(i, q)] + beta * dirn[(i, q)];
+            }
+        }
+    }
+    for (q, (lat, blk)) in latents.iter_mut().zip(blocks).enumerate() {
+        lat.m = (0..m).map(|i| sol[(i, q)]).collect();
+        lat.c = blk.c;
+        params.set_latent(q, lat);
+    }
+    Ok(iters)
+}
+
+/// Cosine decay from `lr` at epoch 0 to `lr·final_fraction` at the last epoch: a fixed
+/// budget of epochs then ends with small steps (Adam's noise floor scales with its step),
+/// so the ELBO settles instead of oscillating at the level a large constant rate allows.
+fn lr_at(lr: f64, final_fraction: f64, epoch: usize, epochs: usize) -> f64 {
+    if epochs <= 1 {
+        return lr;
+    }
+    let progress = epoch as f64 / (epochs - 1) as f64;
+    let f = final_fraction + (1.0 - final_fraction) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+    lr * f
+}
+
+/// Whether the mean ELBO of the last `window` entries exceeds that of the `window` before
+/// by less than `tol`. Means over windows, not two single values, so that minibatch noise
+/// in per-epoch ELBOs neither stops a fit early nor keeps a converged one running.
+fn window_converged(h: &[f64], window: usize, tol: f64) -> bool {
+    let w = window.max(1);
+    if h.len() < 2 * w {
+        return false;
+    }
+    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
+    let k = h.len();
+    mean(&h[k - w..]) - mean(&h[k - 2 * w..k - w]) < tol
+}
+
+/// Which flat entries the optimizer may move (q(v) is solved in closed form).
 fn trainable_mask(cfg: &GpConfig, l: &Layout) -> Vec<bool> {
     let mut mask = vec![true; l.len()];
     let (_, _, _, mo, _) = l.latent_fields();
@@ -412,4 +716,16 @@ pub(crate) fn closed_form_sweep_for_tests(
     jitter: Jitter,
 ) {
     closed_form_sweep(p, x, y, num_data, jitter).expect("closed-form sweep");
+}
+
+/// Test hook: the joint variational optimum (panics on numerical failure).
+#[cfg(test)]
+pub(crate) fn variational_optimum_for_tests(
+    p: &mut GpParams,
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    num_data: f64,
+    jitter: Jitter,
+) -> usize {
+    variational_optimum(p, x, y, num_data, jitter, 1e-12).expect("variational optimum")
 }

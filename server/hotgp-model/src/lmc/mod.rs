@@ -11,7 +11,9 @@
 //! noise: then every output is its own GP and no output informs another.
 //!
 //! Parameters live in one flat vector ([`Layout`]) so the optimizer is one loop; each
-//! positive quantity is stored raw through [`crate::positive::Positive`].
+//! positive quantity is stored raw: kernel scales and lengthscales as logs
+//! ([`crate::positive::LogPositive`]), noises through softplus with a floor
+//! ([`crate::positive::Positive`]).
 
 mod elbo;
 mod fit;
@@ -26,7 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::kernel::Matern52;
 use crate::likelihood::Noise;
-use crate::positive::Positive;
+use crate::positive::{LogPositive, Positive};
 use crate::variational::Latent;
 
 /// How outputs are mixed.
@@ -44,11 +46,23 @@ pub enum Mixer {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum VariationalUpdate {
-    /// Closed-form coordinate ascent on the full subsample once per epoch (each latent's
-    /// optimal Gaussian given the others), Adam for everything else.
+    /// Closed-form updates on the full subsample: with Adam, one Gauss–Seidel sweep per
+    /// epoch (each latent's optimal Gaussian given the others); with L-BFGS, the joint
+    /// optimum at every evaluation.
     #[default]
     ClosedForm,
     /// Adam on the variational parameters too (the reference code's scheme).
+    Adam,
+}
+
+/// Which optimizer fits the hyperparameters.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum GpOptimizer {
+    /// Full-batch L-BFGS on the profile ELBO (q(v) at its optimum at every evaluation).
+    Lbfgs,
+    /// Minibatch Adam (`lr`, `batch_size`, `max_epochs`), q(v) swept once per epoch.
+    #[default]
     Adam,
 }
 
@@ -74,8 +88,10 @@ pub struct GpConfig {
     pub max_epochs: usize,
     /// Epochs always run (also on warm starts).
     pub min_epochs: usize,
-    /// Stop when the full-data ELBO improved by less than `tol` (absolute, per datum —
-    /// the ELBO is already an average over data) over the last `window` epochs.
+    /// Stop when the mean ELBO per datum of the last `window` epochs exceeds that of the
+    /// `window` epochs before by less than `tol` (absolute, per datum: the ELBO is
+    /// already an average over data). Adam's per-epoch ELBO is the mean of its minibatch
+    /// ELBOs; L-BFGS's is the full-data value per iteration.
     pub tol: f64,
     /// Window of the convergence check, in epochs.
     pub window: usize,
@@ -93,6 +109,21 @@ pub struct GpConfig {
     pub init_signal_fraction: f64,
     /// Lloyd iterations of the k-means that places the inducing inputs.
     pub kmeans_iters: usize,
+    /// Adam's rate at the last epoch as a fraction of `lr` (cosine decay over
+    /// `max_epochs`; 1 keeps it constant).
+    pub lr_final_fraction: f64,
+    /// Optimizer of the hyperparameters. `tol`, `window` and `min_epochs` apply to both
+    /// (per iteration for L-BFGS, per epoch for Adam).
+    pub optimizer: GpOptimizer,
+    /// Hard cap on L-BFGS iterations.
+    pub max_iters: usize,
+    /// Curvature pairs L-BFGS keeps.
+    pub lbfgs_memory: usize,
+    /// Largest change of any raw parameter in one L-BFGS step.
+    pub lbfgs_max_step: f64,
+    /// Relative residual at which the conjugate-gradient solve for the optimal
+    /// variational means stops.
+    pub cg_tol: f64,
 }
 
 impl Default for GpConfig {
@@ -103,9 +134,13 @@ impl Default for GpConfig {
             noise_rank: 4,
             mixer: Mixer::Learned,
             variational_update: VariationalUpdate::ClosedForm,
-            lr: 1e-2,
+            // Measured on Reacher-v5 / HalfCheetah-v5 (5000/1000, bench/quality): with
+            // log-scale kernel parameters, 300 epochs at 0.02 decaying to 0.002 reach a
+            // higher ELBO (Reacher 4.38 vs 2.58) than 1000 constant-0.01 epochs did with
+            // softplus ones, in under a third of the time.
+            lr: 2e-2,
             batch_size: 256,
-            max_epochs: 1000,
+            max_epochs: 300,
             min_epochs: 10,
             tol: 1e-3,
             window: 10,
@@ -116,12 +151,19 @@ impl Default for GpConfig {
             noise_floor: 1e-4,
             init_signal_fraction: 0.5,
             kmeans_iters: 10,
+            lr_final_fraction: 0.1,
+            optimizer: GpOptimizer::Adam,
+            max_iters: 500,
+            lbfgs_memory: 10,
+            lbfgs_max_step: 1.0,
+            cg_tol: 1e-9,
         }
     }
 }
 
-/// Constraints of the positive parameters.
-pub const KERNEL_POSITIVE: Positive = Positive::new(0.0);
+/// Transform of the kernel's positive parameters (scale, lengthscales): log, so that
+/// Adam's steps are relative (see [`LogPositive`]); the noise keeps softplus with a floor.
+pub const KERNEL_POSITIVE: LogPositive = LogPositive;
 
 /// Where each parameter sits in the flat vector.
 ///

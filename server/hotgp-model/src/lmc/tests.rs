@@ -4,7 +4,7 @@ use faer::Mat;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::fit::closed_form_sweep_for_tests;
+use super::fit::{closed_form_sweep_for_tests, variational_optimum_for_tests};
 use super::*;
 
 fn random_params(l: Layout, rng: &mut ChaCha8Rng) -> GpParams {
@@ -255,4 +255,137 @@ fn predictor_matches_the_training_forward_pass() {
             }
         }
     }
+}
+
+/// The joint variational optimum with several coupled latents (correlated noise, dense
+/// mixing) zeroes the gradient of every variational parameter at once, and no
+/// Gauss–Seidel sweep can improve on it.
+#[test]
+fn variational_optimum_is_a_joint_stationary_point() {
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let l = Layout {
+        d: 2,
+        t: 4,
+        q: 3,
+        m: 6,
+        r: 2,
+    };
+    let mut p = random_params(l, &mut rng);
+    let (x, y) = data(40, l.d, l.t, &mut rng);
+    let jit = Jitter {
+        kzz: 1e-6,
+        max: 1e-6,
+        latent: 0.0,
+        output: 0.0,
+    };
+    // num_data ≠ n: the scale N/n enters every block.
+    let num_data = 55.0;
+    let before = elbo(&p, x.as_ref(), y.as_ref(), num_data, jit, None).unwrap().elbo;
+    variational_optimum_for_tests(&mut p, x.as_ref(), y.as_ref(), num_data, jit);
+    let mut g = vec![0.0; l.len()];
+    let at = elbo(&p, x.as_ref(), y.as_ref(), num_data, jit, Some(&mut g))
+        .unwrap()
+        .elbo;
+    assert!(at > before);
+    let (_, _, _, mo, _) = l.latent_fields();
+    for q in 0..l.q {
+        let b = l.latent(q);
+        let gmax = g[b + mo..b + l.latent_len()].iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        assert!(gmax < 1e-8, "latent {q}: variational gradient {gmax:e}");
+    }
+    let mut swept = p.clone();
+    closed_form_sweep_for_tests(&mut swept, x.as_ref(), y.as_ref(), num_data, jit);
+    let after = elbo(&swept, x.as_ref(), y.as_ref(), num_data, jit, None).unwrap().elbo;
+    assert!((after - at).abs() < 1e-10, "sweep moved the optimum: {at} → {after}");
+}
+
+/// The profile ELBO F(θ) = max_v L(θ, v) has gradient ∂L/∂θ at the optimal v (envelope
+/// theorem): what the L-BFGS fit uses. Checked against central differences of F itself,
+/// re-solving q(v) at each perturbed θ, for a coordinate of every hyperparameter group.
+#[test]
+fn profile_elbo_gradient_matches_central_differences() {
+    let mut rng = ChaCha8Rng::seed_from_u64(32);
+    let l = Layout {
+        d: 2,
+        t: 3,
+        q: 2,
+        m: 5,
+        r: 1,
+    };
+    let mut p = random_params(l, &mut rng);
+    let (x, y) = data(30, l.d, l.t, &mut rng);
+    let jit = Jitter {
+        kzz: 1e-6,
+        max: 1e-6,
+        latent: 0.0,
+        output: 0.0,
+    };
+    let n = x.nrows() as f64;
+    let profile = |p: &GpParams| -> f64 {
+        let mut p = p.clone();
+        variational_optimum_for_tests(&mut p, x.as_ref(), y.as_ref(), n, jit);
+        elbo(&p, x.as_ref(), y.as_ref(), n, jit, None).unwrap().elbo
+    };
+    variational_optimum_for_tests(&mut p, x.as_ref(), y.as_ref(), n, jit);
+    let mut g = vec![0.0; l.len()];
+    elbo(&p, x.as_ref(), y.as_ref(), n, jit, Some(&mut g)).unwrap();
+    let (os, ls, zo, _, _) = l.latent_fields();
+    let coords = [
+        l.latent(0) + os,
+        l.latent(1) + ls + 1,
+        l.latent(0) + zo + 3,
+        l.mix() + 2,
+        l.task_noise() + 1,
+        l.global_noise(),
+        l.noise_factor() + 2,
+    ];
+    for &k in &coords {
+        let h = 1e-5;
+        let (mut hi, mut lo) = (p.clone(), p.clone());
+        hi.flat[k] += h;
+        lo.flat[k] -= h;
+        let fd = (profile(&hi) - profile(&lo)) / (2.0 * h);
+        // grad is of the loss −L.
+        let an = -g[k];
+        assert!(
+            (fd - an).abs() < 1e-6 * (1.0 + an.abs()),
+            "coord {k}: fd {fd:e} vs {an:e}"
+        );
+    }
+}
+
+/// A full L-BFGS fit raises the ELBO well above the Adam fit with the same evaluation
+/// budget and ends on a converged, finite report.
+#[test]
+fn lbfgs_fit_converges_and_beats_adam_on_equal_budget() {
+    let mut rng = ChaCha8Rng::seed_from_u64(33);
+    let (x, y) = data(120, 2, 3, &mut rng);
+    let cfg = GpConfig {
+        num_inducing: 15,
+        noise_rank: 1,
+        optimizer: GpOptimizer::Lbfgs,
+        ..GpConfig::default()
+    };
+    let mut gp = ResidualGp::new(cfg.clone());
+    let rep = gp
+        .fit(x.as_ref(), y.as_ref(), &mut ChaCha8Rng::seed_from_u64(1))
+        .unwrap();
+    assert!(rep.converged, "L-BFGS did not converge in {} iterations", rep.epochs);
+    assert!(rep.elbo.is_finite() && rep.elbo_history.windows(2).all(|w| w[1] >= w[0] - 1e-12));
+    let mut adam = ResidualGp::new(GpConfig {
+        optimizer: GpOptimizer::Adam,
+        max_epochs: rep.evaluations,
+        batch_size: 120,
+        tol: -1.0,
+        ..cfg
+    });
+    let rep_adam = adam
+        .fit(x.as_ref(), y.as_ref(), &mut ChaCha8Rng::seed_from_u64(1))
+        .unwrap();
+    assert!(
+        rep.elbo > rep_adam.elbo,
+        "L-BFGS {} vs Adam {}",
+        rep.elbo,
+        rep_adam.elbo
+    );
 }
