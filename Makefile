@@ -5,7 +5,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service quality clean
+.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop quality clean
 
 $(STAMP): requirements-dev.txt clients/requirements-tasks.txt clients/pyproject.toml
 	python3 -m venv .venv
@@ -54,6 +54,10 @@ bench: setup
 bench-service: setup
 	mkdir -p runs
 	$(PY) bench/service_bench.py --hotgpd $(CURDIR)/target/release/hotgpd --out runs/bench_service.json
+
+# What the model costs the training loop: HOT-GP vs model-free SAC per real step.
+bench-loop: setup
+	$(PY) bench/loop_overhead.py --out runs/loop_overhead.json
 
 # Model quality on Reacher-v5 and HalfCheetah-v5 vs a skilled GPyTorch user.
 quality: setup

@@ -242,11 +242,14 @@ class TrainConfig:
     hucrl_clip: float = 0.025
     """Clamp of the hallucinated perturbation in raw delta units (reference)."""
     gp_epochs: int
-    """GP epochs per refit in the reference; the server may treat it as a cap."""
+    """GP epochs per refit (the reference's count; the server's cap, since its fit also stops
+    on convergence and warm-starts from the previous refit)."""
     model_weight_decay: float
     """NN-mean Adam weight decay."""
     model_lr: float = 1e-3
-    gp_lr: float = 5e-3
+    gp_lr: float | None = None
+    """GP Adam learning rate; None = the server's default (2e-2 with cosine decay on
+    log-scale kernel parameters, measured better than the reference's constant 5e-3)."""
     gp_subsample: int = 1000
     num_inducing: int = 100
     ensemble_size: int = 7
