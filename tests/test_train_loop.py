@@ -127,3 +127,11 @@ def test_cli_rejects_unknown_config_key() -> None:
     proc = _cli("train", "--task", "reacher", "--method", "sac", "--set", "no_such_key=1")
     assert proc.returncode == 2
     assert "unknown config key" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_ppo_baseline_stops_at_its_budget(tmp_path: Path) -> None:
+    cfg = resolve("reacher", "ppo", seed=0, total_steps=200, eval_interval_steps=100)
+    result = train(cfg, RunOptions(run_dir=tmp_path / "ppo", progress=False))
+    steps = [int(r["step"]) for r in _rows(tmp_path / "ppo" / "metrics.csv")]
+    assert steps == [0, 100, 200]
+    assert result.model_version == 0 and np.isfinite(result.final_return)

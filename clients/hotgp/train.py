@@ -645,6 +645,31 @@ def train(
         log.close(f"{cfg.method} on {cfg.task} (seed {cfg.seed})")
         env.close()
         eval_env.close()
+    result = _result(
+        cfg,
+        opts,
+        log,
+        started,
+        timings,
+        version,
+        steps=cfg.total_steps + cfg.initial_exploration_steps,
+        sac_rows_real=real_rb.drawn,
+        sac_rows_imagined=imagined.drawn,
+    )
+    return result
+
+
+def _result(
+    cfg: TrainConfig,
+    opts: RunOptions,
+    log: RunLog,
+    started: float,
+    timings: Timings,
+    version: int,
+    steps: int,
+    **rows: int,
+) -> RunResult:
+    """The run's summary (also written to ``summary.json``)."""
     wall = time.perf_counter() - started
     returns = [r["eval_return"] for r in log.rows]
     result = RunResult(
@@ -654,13 +679,11 @@ def train(
         final_success=float(log.rows[-1]["eval_success"]),
         real_steps=cfg.total_steps,
         wall_seconds=wall,
-        seconds_per_real_step=(
-            (wall - timings.evaluation) / max(cfg.total_steps + cfg.initial_exploration_steps, 1)
-        ),
+        # Evaluation episodes are not part of the loop's cost.
+        seconds_per_real_step=(wall - timings.evaluation) / max(steps, 1),
         model_version=version,
         timings=timings.as_dict(),
-        sac_rows_real=real_rb.drawn,
-        sac_rows_imagined=imagined.drawn,
+        **rows,
     )
     (opts.run_dir / "summary.json").write_text(
         json.dumps({**result.__dict__, "run_dir": str(result.run_dir)}, indent=2)
@@ -678,7 +701,17 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
     opts.run_dir.mkdir(parents=True, exist_ok=True)
     (opts.run_dir / "config.json").write_text(json.dumps({"train": cfg.to_dict()}, indent=2))
     log = RunLog(opts.run_dir, tensorboard=opts.tensorboard)
-    ppo = PPO("MlpPolicy", env, seed=cfg.seed, device="cpu", verbose=0)
+    # SB3's default rollout of 2048 steps would overrun short budgets.
+    n_steps = min(2048, max(64, cfg.total_steps))
+    ppo = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=n_steps,
+        batch_size=min(64, n_steps),
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+    )
     started = time.perf_counter()
     timings = Timings()
 
@@ -712,7 +745,7 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
                 do_eval(self.num_timesteps)
                 if bar is not None:
                     bar.set_postfix(ret=f"{log.rows[-1]['eval_return']:.2f}")
-            return True
+            return self.num_timesteps < cfg.total_steps  # stop at the budget
 
     do_eval(0)
     try:
@@ -723,16 +756,4 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
         if bar is not None:
             bar.close()
         log.close(f"ppo on {cfg.task} (seed {cfg.seed})")
-    wall = time.perf_counter() - started
-    returns = [r["eval_return"] for r in log.rows]
-    return RunResult(
-        run_dir=opts.run_dir,
-        final_return=float(returns[-1]),
-        best_return=float(max(returns)),
-        final_success=float(log.rows[-1]["eval_success"]),
-        real_steps=cfg.total_steps,
-        wall_seconds=wall,
-        seconds_per_real_step=(wall - timings.evaluation) / max(cfg.total_steps, 1),
-        model_version=0,
-        timings=timings.as_dict(),
-    )
+    return _result(cfg, opts, log, started, timings, 0, steps=cfg.total_steps)
