@@ -130,7 +130,9 @@ def test_cli_rejects_unknown_config_key() -> None:
 
 
 def test_ppo_baseline_stops_at_its_budget(tmp_path: Path) -> None:
-    cfg = resolve("reacher", "ppo", seed=0, total_steps=200, eval_interval_steps=100)
+    cfg = resolve(
+        "reacher", "ppo", seed=0, total_steps=200, eval_interval_steps=100, eval_episodes=2
+    )
     result = train(cfg, RunOptions(run_dir=tmp_path / "ppo", progress=False))
     steps = [int(r["step"]) for r in _rows(tmp_path / "ppo" / "metrics.csv")]
     assert steps == [0, 100, 200]
