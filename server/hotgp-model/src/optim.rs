@@ -101,7 +101,7 @@ impl Lbfgs {
     /// here checks only sufficient decrease, not the curvature condition).
     pub fn push(&mut self, s: Vec<f64>, y: Vec<f64>) -> bool {
         let sy = dot(&s, &y);
-        if !(sy > 1e-10 * norm(&s) * norm(&y)) {
+        if sy.is_nan() || sy <= 1e-10 * norm(&s) * norm(&y) {
             return false;
         }
         if self.s.len() == self.memory {

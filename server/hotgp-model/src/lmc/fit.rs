@@ -252,7 +252,7 @@ fn fit_lbfgs(
     for iter in 0..cfg.max_iters.max(1) {
         let mut dir = opt.direction(&grad);
         let mut slope = dot(&dir, &grad);
-        if !(slope < 0.0) {
+        if slope.is_nan() || slope >= 0.0 {
             opt.reset();
             dir = grad.iter().map(|g| -g).collect();
             slope = dot(&dir, &grad);
