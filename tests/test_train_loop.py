@@ -137,3 +137,14 @@ def test_ppo_baseline_stops_at_its_budget(tmp_path: Path) -> None:
     steps = [int(r["step"]) for r in _rows(tmp_path / "ppo" / "metrics.csv")]
     assert steps == [0, 100, 200]
     assert result.model_version == 0 and np.isfinite(result.final_return)
+
+
+def test_hucrl_with_learned_eta(tmp_path: Path, hotgpd: Any) -> None:
+    cfg, result, status = _run(
+        tmp_path, hotgpd, "hucrl", "loop-hucrl-eta", hucrl_mode="eta", total_steps=100
+    )
+    assert cfg.rule == "hucrl"
+    assert result.model_version == status.version >= 2
+    # The model saw the real action dims only; SAC trained on imagined rows.
+    assert status.action_dim == 2
+    assert result.sac_rows_imagined > 0 and result.sac_rows_real == 0

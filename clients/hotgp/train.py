@@ -208,6 +208,28 @@ class RealData:
         return self.s[sl].copy(), self.a[sl].copy(), self.s2[sl].copy(), self.r[sl].copy()
 
 
+class HallucinatedControl(gym.ActionWrapper):
+    """H-UCRL's augmented action space: the real action plus ``eta`` in [-1, 1]^d.
+
+    The environment sees only the real part; imagined rollouts send ``eta`` to the model's
+    ``hucrl`` rule, so the learner picks which plausible next state it wants.
+    """
+
+    def __init__(self, env: gym.Env, state_dim: int) -> None:
+        super().__init__(env)
+        box = env.action_space
+        assert isinstance(box, gym.spaces.Box)
+        self.real_dim = box.shape[0]
+        self.action_space = gym.spaces.Box(
+            low=np.concatenate([box.low, -np.ones(state_dim)]).astype(box.dtype),
+            high=np.concatenate([box.high, np.ones(state_dim)]).astype(box.dtype),
+            dtype=box.dtype,
+        )
+
+    def action(self, action: Array) -> Array:
+        return np.asarray(action)[: self.real_dim]
+
+
 # ---- the model side (runs in a worker thread when async) -------------------------------
 
 
@@ -268,9 +290,16 @@ def model_update(
             with torch.no_grad():
                 scaled = actor(torch.as_tensor(s, dtype=torch.float32)).numpy()
             scaled = scaled.astype(np.float64)
-            a = unscale(scaled)
+            # With hallucinated control the policy's last d outputs are H-UCRL's eta.
+            a = unscale(scaled)[:, : spec.act_dim]
+            extra = {"eta": scaled[:, spec.act_dim :]} if cfg.rule == "hucrl" else {}
             res = client.rollout(
-                s, a, cfg.rule, seed=_request_seed(cfg.seed, refit_index, c, k), **params
+                s,
+                a,
+                cfg.rule,
+                seed=_request_seed(cfg.seed, refit_index, c, k),
+                **params,
+                **extra,
             )
             version = int(res.version)
             done = np.asarray(spec.termination_fn(s, a, res.next_states), dtype=bool)
@@ -460,6 +489,9 @@ def train(
     spec = tasks.TASKS[cfg.task]
     env = tasks.make(cfg.task, seed=cfg.seed)
     eval_env = tasks.make(cfg.task, seed=cfg.seed + 10_000)
+    if cfg.rule == "hucrl":  # the policy also outputs eta (H-UCRL's hallucinated control)
+        env = HallucinatedControl(env, spec.obs_dim)
+        eval_env = HallucinatedControl(eval_env, spec.obs_dim)
     env.action_space.seed(cfg.seed + 2)
     rng = np.random.default_rng(cfg.seed)
     (opts.run_dir).mkdir(parents=True, exist_ok=True)
@@ -492,7 +524,7 @@ def train(
 
     def env_step(o: Array, a: Array) -> tuple[Array, bool]:
         o2, r, term, trunc, _ = env.step(a)
-        data.add(o, a, float(r), o2)
+        data.add(o, a[: spec.act_dim], float(r), o2)
         real_rb.extend(
             o[None], o2[None], sac.policy.scale_action(a)[None], np.array([r]), np.array([term])
         )
