@@ -148,3 +148,29 @@ def test_hucrl_with_learned_eta(tmp_path: Path, hotgpd: Any) -> None:
     # The model saw the real action dims only; SAC trained on imagined rows.
     assert status.action_dim == 2
     assert result.sac_rows_imagined > 0 and result.sac_rows_real == 0
+
+
+def test_compare_methods_by_seeds(tmp_path: Path, hotgpd: Any) -> None:
+    sets = {**TINY, "total_steps": 100, "initial_exploration_steps": 100}
+    args = ["compare", "--task", "sparse-reacher", "--methods", "mean", "sac"]
+    args += ["--seeds", "0", "1", "--jobs", "2", "--endpoint", hotgpd.endpoint]
+    args += ["--run-dir", str(tmp_path / "cmp")]
+    for k, v in sets.items():
+        args += ["--set", f"{k}={v}"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "hotgp", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    base = tmp_path / "cmp"
+    summary = json.loads((base / "summary.json").read_text())
+    assert set(summary) == {"mean", "sac"}
+    assert all(np.isfinite(s["final_mean"]) and s["final_ci95"] >= 0 for s in summary.values())
+    assert (base / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+    for method in ("mean", "sac"):
+        for seed in (0, 1):
+            assert (base / method / f"seed{seed}" / "metrics.csv").exists()
+    assert "final return" in proc.stdout
