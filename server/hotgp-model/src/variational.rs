@@ -143,10 +143,23 @@ impl Latent {
                 m_bar[i] += wc[i] * mean_bar[j];
             }
         }
-        // W diag(v̄) and P diag(v̄)
-        let wv = Mat::<f64>::from_fn(mm, b, |i, j| fw.w[(i, j)] * var_bar[j]);
-        let pv = Mat::<f64>::from_fn(mm, b, |i, j| fw.p[(i, j)] * var_bar[j]);
-        // C̄ = 2 W diag(v̄) Pᵀ, lower part, plus the KL gradient C − diag(1/C_ii).
+        // W diag(v̄), P diag(v̄) and W̄ = m μ̄ᵀ − 2 W diag(v̄) (+ 2 C P diag(v̄) below),
+        // column by column (contiguous, vectorizable).
+        let mut wv = fw.w.clone();
+        let mut pv = fw.p.clone();
+        let mut w_bar = Mat::<f64>::zeros(mm, b);
+        for j in 0..b {
+            let (vb, mb) = (var_bar[j], mean_bar[j]);
+            let wvc = wv.col_as_slice_mut(j);
+            wvc.iter_mut().for_each(|v| *v *= vb);
+            pv.col_as_slice_mut(j).iter_mut().for_each(|v| *v *= vb);
+            for ((o, &wvi), &mi) in w_bar.col_as_slice_mut(j).iter_mut().zip(wvc.iter()).zip(&self.m) {
+                *o = mi * mb - 2.0 * wvi;
+            }
+        }
+        // C̄ = 2 W diag(v̄) Pᵀ, lower part, plus the KL gradient C − diag(1/C_ii). (faer's
+        // triangular products, half the flops here and for C P below, ran slower at
+        // M = 100 than these dense GEMMs: 22.8–24.7 vs 20.8–21.8 ms per ELBO step.)
         let mut c_bar = Mat::<f64>::zeros(mm, mm);
         gemm(&mut c_bar, false, wv.as_ref(), fw.p.transpose(), 2.0);
         for j in 0..mm {
@@ -158,8 +171,6 @@ impl Latent {
             }
             c_bar[(j, j)] -= kl_bar / self.c[(j, j)];
         }
-        // W̄ = m μ̄ᵀ − 2 W diag(v̄) + 2 C P diag(v̄)
-        let mut w_bar = Mat::<f64>::from_fn(mm, b, |i, j| self.m[i] * mean_bar[j] - 2.0 * wv[(i, j)]);
         gemm(&mut w_bar, true, self.c.as_ref(), pv.as_ref(), 2.0);
         // K̄_ZX = L^{-T} W̄ ;  L̄ = −K̄_ZX Wᵀ
         solve_lower_transpose(fw.l.as_ref(), &mut w_bar);
@@ -167,7 +178,9 @@ impl Latent {
         let mut l_bar = Mat::<f64>::zeros(mm, mm);
         gemm(&mut l_bar, false, kzx_bar.as_ref(), fw.w.transpose(), -1.0);
         let kzz_bar = cholesky_backward(fw.l.as_ref(), l_bar.as_ref());
-        let gx = self.kernel.backward(self.z.as_ref(), x, &fw.kzx, kzx_bar.as_ref());
+        let gx = self
+            .kernel
+            .backward_first(self.z.as_ref(), x, &fw.kzx, kzx_bar.as_ref());
         let gz = self
             .kernel
             .backward(self.z.as_ref(), self.z.as_ref(), &fw.kzz, kzz_bar.as_ref());

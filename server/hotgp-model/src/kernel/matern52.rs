@@ -132,26 +132,62 @@ impl Matern52 {
         eval: &KernelEval,
         k_bar: MatRef<'_, f64>,
     ) -> KernelGrad {
+        self.backward_impl(a, b, eval, k_bar, true)
+    }
+
+    /// [`Self::backward`] without the gradient to `b` (left `0 × D`): the batch inputs of
+    /// `K_ZX` are data, and that GEMM was a tenth of the kernel's backward.
+    pub fn backward_first(
+        &self,
+        a: MatRef<'_, f64>,
+        b: MatRef<'_, f64>,
+        eval: &KernelEval,
+        k_bar: MatRef<'_, f64>,
+    ) -> KernelGrad {
+        self.backward_impl(a, b, eval, k_bar, false)
+    }
+
+    fn backward_impl(
+        &self,
+        a: MatRef<'_, f64>,
+        b: MatRef<'_, f64>,
+        eval: &KernelEval,
+        k_bar: MatRef<'_, f64>,
+        want_b: bool,
+    ) -> KernelGrad {
         let (n, m, d) = (a.nrows(), b.nrows(), self.dim());
         let s = self.scale;
         let mut g = Mat::<f64>::zeros(n, m);
         let mut scale_bar = 0.0;
+        let mut gr = vec![0.0; n];
+        let mut gc = vec![0.0; m];
         for j in 0..m {
+            let kb = k_bar.col(j).try_as_col_major().map(|c| c.as_slice());
+            let (kc, pc) = (eval.k.col_as_slice(j), eval.psi.col_as_slice(j));
+            let gcol = g.col_as_slice_mut(j);
+            let mut col_sum = 0.0;
             for i in 0..n {
-                let kb = k_bar[(i, j)];
-                g[(i, j)] = kb * s * eval.psi[(i, j)];
-                scale_bar += kb * eval.k[(i, j)];
+                let kbi = match kb {
+                    Some(c) => c[i],
+                    None => k_bar[(i, j)],
+                };
+                let v = kbi * s * pc[i];
+                gcol[i] = v;
+                col_sum += v;
+                gr[i] += v;
+                scale_bar += kbi * kc[i];
             }
+            gc[j] = col_sum;
         }
         let scale_bar = if s != 0.0 { scale_bar / s } else { 0.0 };
-        let gr: Vec<f64> = (0..n).map(|i| (0..m).map(|j| g[(i, j)]).sum()).collect();
-        let gc: Vec<f64> = (0..m).map(|j| g.col_as_slice(j).iter().sum()).collect();
         let mut gb = Mat::<f64>::zeros(n, d);
         gemm(&mut gb, false, g.as_ref(), b, 1.0);
-        let mut gta = Mat::<f64>::zeros(m, d);
-        gemm(&mut gta, false, g.transpose(), a, 1.0);
+        let mut gta = Mat::<f64>::zeros(if want_b { m } else { 0 }, d);
+        if want_b {
+            gemm(&mut gta, false, g.transpose(), a, 1.0);
+        }
         let mut a_bar = Mat::<f64>::zeros(n, d);
-        let mut b_bar = Mat::<f64>::zeros(m, d);
+        let mut b_bar = Mat::<f64>::zeros(if want_b { m } else { 0 }, d);
         let mut ls_bar = vec![0.0; d];
         for k in 0..d {
             let l = self.lengthscale[k];
@@ -164,7 +200,9 @@ impl Matern52 {
             }
             for j in 0..m {
                 let bjk = b[(j, k)];
-                b_bar[(j, k)] = (gta[(j, k)] - gc[j] * bjk) * il2;
+                if want_b {
+                    b_bar[(j, k)] = (gta[(j, k)] - gc[j] * bjk) * il2;
+                }
                 acc += gc[j] * bjk * bjk;
             }
             ls_bar[k] = acc * il2 / l;

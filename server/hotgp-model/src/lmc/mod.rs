@@ -135,12 +135,13 @@ impl Default for GpConfig {
             mixer: Mixer::Learned,
             variational_update: VariationalUpdate::ClosedForm,
             // Measured on Reacher-v5 / HalfCheetah-v5 (5000/1000, bench/quality): with
-            // log-scale kernel parameters, 300 epochs at 0.02 decaying to 0.002 reach a
-            // higher ELBO (Reacher 4.38 vs 2.58) than 1000 constant-0.01 epochs did with
-            // softplus ones, in under a third of the time.
+            // log-scale kernel parameters, cosine-decayed Adam (0.02 → 0.002) beats 1000
+            // constant-0.01 epochs with softplus ones. Over the β-NLL mean the ELBO
+            // flattens early: 150 epochs give the same held-out NLL as 300 (Reacher
+            // −46.6 vs −46.5, HalfCheetah −10.8 vs −10.9) in half the time.
             lr: 2e-2,
             batch_size: 256,
-            max_epochs: 300,
+            max_epochs: 150,
             min_epochs: 10,
             tol: 1e-3,
             window: 10,

@@ -17,7 +17,7 @@ use crate::{ModelError, Prediction};
 
 /// Size of the ensemble and the network/training settings of each member.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct EnsembleConfig {
     /// Number of members.
     pub members: usize,
@@ -32,7 +32,11 @@ impl Default for EnsembleConfig {
         Self {
             members: 7,
             elites: 5,
-            mlp: MlpConfig::default(),
+            // The MBPO baseline trains its members as the reference does (plain NLL).
+            mlp: MlpConfig {
+                nll_beta: 0.0,
+                ..MlpConfig::default()
+            },
         }
     }
 }

@@ -119,6 +119,9 @@ fn check_config(d_in: usize, d_out: usize, cfg: &MlpConfig) -> Result<(), ModelE
     if cfg.min_logvar.partial_cmp(&cfg.max_logvar) != Some(std::cmp::Ordering::Less) {
         return Err(invalid("min_logvar", "must be below max_logvar"));
     }
+    if !(0.0..=1.0).contains(&cfg.nll_beta) {
+        return Err(invalid("nll_beta", "must lie in [0, 1]"));
+    }
     Ok(())
 }
 

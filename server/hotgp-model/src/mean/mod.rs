@@ -36,7 +36,7 @@ use serde::{Deserialize, Serialize};
 
 /// Hyper-parameters of a [`GaussianMlp`] and of its training.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct MlpConfig {
     /// Width of every hidden layer.
     pub hidden: usize,
@@ -60,6 +60,10 @@ pub struct MlpConfig {
     pub min_rel_improvement: f64,
     /// Safety cap on the number of epochs of one fit.
     pub max_epochs: usize,
+    /// β of the β-NLL loss (0: plain heteroscedastic NLL). With β = 0 on Reacher-v5 the
+    /// network leaves 6 of 9 varying outputs unlearned (held-out RMSE ≈ their std) and
+    /// early stopping ends the fit at epoch 20; β = 0.5 brings them to 2–13% of their std.
+    pub nll_beta: f64,
 }
 
 impl Default for MlpConfig {
@@ -76,6 +80,7 @@ impl Default for MlpConfig {
             patience: 5,
             min_rel_improvement: 0.01,
             max_epochs: 500,
+            nll_beta: 0.5,
         }
     }
 }

@@ -11,11 +11,22 @@ use super::mlp::{gather, GaussianMlp, MlpReport};
 use super::MlpConfig;
 use crate::ModelError;
 
-/// Heteroscedastic Gaussian NLL without ½ and 2π: mean over rows and outputs of
-/// `(μ − y)² · e^{−lv} + lv`.
-pub(crate) fn nll(mu: &Tensor, lv: &Tensor, y: &Tensor) -> candle_core::Result<Tensor> {
+/// Smallest half-batch worth a second thread.
+const MIN_SPLIT_ROWS: usize = 64;
+
+/// Heteroscedastic Gaussian NLL without ½ and 2π, β-weighted (Seitzer et al., ICLR 2022):
+/// mean over rows and outputs of `sg(e^{β·lv}) · ((μ − y)² · e^{−lv} + lv)`, `sg` stopping
+/// the gradient. β = 0 is the plain NLL, whose mean gradient is scaled by 1/σ², so an
+/// output the network first explains as noise stops being learned; β = 0.5 undoes half of
+/// that scaling.
+pub(crate) fn nll(mu: &Tensor, lv: &Tensor, y: &Tensor, beta: f64) -> candle_core::Result<Tensor> {
     let d2 = (mu - y)?.sqr()?;
-    ((d2 * lv.neg()?.exp()?)? + lv)?.mean_all()
+    let per = ((d2 * lv.neg()?.exp()?)? + lv)?;
+    if beta == 0.0 {
+        return per.mean_all();
+    }
+    let w = (lv.detach() * beta)?.exp()?;
+    (per * w)?.mean_all()
 }
 
 /// Checks shapes, index ranges and finiteness of the rows a fit will read.
@@ -143,7 +154,7 @@ impl GaussianMlp {
         let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
         let (mu, lv) = self.forward(&ts, xb, Par::Seq, true)?;
         let lv = lv.ok_or_else(|| ModelError::Network("log-variance head missing".into()))?;
-        let loss = nll(&mu, &lv, yb)?;
+        let loss = nll(&mu, &lv, yb, self.cfg.nll_beta)?;
         let grads = loss.backward()?;
         let mut g = vec![0.0; self.params.len()];
         for ((off, _), v) in blocks.iter().zip(&vars) {
@@ -157,6 +168,35 @@ impl GaussianMlp {
         Ok((loss.to_scalar::<f64>()?, g))
     }
 
+    /// Loss and gradient on `rows`, split into halves computed on two rayon workers when
+    /// the batch is large enough: the loss is a mean over rows, so the row-weighted mean
+    /// of the halves is exact, and 128-row GEMMs still run near full speed (one 256-row
+    /// batch on one core left the second idle; faer's own split of a 256×200×200 GEMM
+    /// gained less).
+    fn batch_loss_and_grad(
+        &self,
+        x: MatRef<'_, f64>,
+        y: MatRef<'_, f64>,
+        rows: &[usize],
+    ) -> Result<(f64, Vec<f64>), ModelError> {
+        let one = |r: &[usize]| -> Result<(f64, Vec<f64>), ModelError> {
+            let xb = gather(x, r.iter().copied())?;
+            let yb = gather(y, r.iter().copied())?;
+            self.loss_and_grad(&xb, &yb)
+        };
+        if rows.len() < 2 * MIN_SPLIT_ROWS || rayon::current_num_threads() < 2 {
+            return one(rows);
+        }
+        let (a, b) = rows.split_at(rows.len() / 2);
+        let (ra, rb) = rayon::join(|| one(a), || one(b));
+        let ((la, mut ga), (lb, gb)) = (ra?, rb?);
+        let (wa, wb) = (a.len() as f64 / rows.len() as f64, b.len() as f64 / rows.len() as f64);
+        for (g, h) in ga.iter_mut().zip(&gb) {
+            *g = wa * *g + wb * h;
+        }
+        Ok((wa * la + wb * lb, ga))
+    }
+
     /// One Adam step on the rows `rows`; returns the batch loss before the step.
     pub(crate) fn train_batch(
         &mut self,
@@ -164,9 +204,7 @@ impl GaussianMlp {
         y: MatRef<'_, f64>,
         rows: &[usize],
     ) -> Result<f64, ModelError> {
-        let xb = gather(x, rows.iter().copied())?;
-        let yb = gather(y, rows.iter().copied())?;
-        let (loss, grad) = self.loss_and_grad(&xb, &yb)?;
+        let (loss, grad) = self.batch_loss_and_grad(x, y, rows)?;
         self.adam
             .update(&mut self.params, &grad, self.cfg.lr, self.cfg.weight_decay);
         Ok(loss)
@@ -256,11 +294,27 @@ mod tests {
         rng.sample(StandardNormal)
     }
 
-    #[test]
-    fn nll_gradient_matches_central_differences() -> Result<(), ModelError> {
+    /// The β-NLL written out in plain Rust from the network's predictions, with the
+    /// weights `e^{β·lv}` taken from `frozen` (the stop-gradient of the loss).
+    fn frozen_beta_nll(net: &GaussianMlp, x: &Mat<f64>, y: &Mat<f64>, beta: f64, frozen: &Mat<f64>) -> f64 {
+        let (mu, lv) = net.predict(x.as_ref()).expect("predict");
+        let mut s = 0.0;
+        for i in 0..y.nrows() {
+            for j in 0..y.ncols() {
+                let d = mu[(i, j)] - y[(i, j)];
+                s += (beta * frozen[(i, j)]).exp() * (d * d * (-lv[(i, j)]).exp() + lv[(i, j)]);
+            }
+        }
+        s / (y.nrows() * y.ncols()) as f64
+    }
+
+    /// Autograd gradient of the (β-)NLL against central differences of the loss written
+    /// out independently, the β weights held at their value in the unperturbed network.
+    fn check_nll_gradient(beta: f64) -> Result<(), ModelError> {
         let cfg = MlpConfig {
             hidden: 6,
             layers: 2,
+            nll_beta: beta,
             ..MlpConfig::default()
         };
         let mut net = GaussianMlp::new(3, 2, &cfg, 1)?;
@@ -273,11 +327,18 @@ mod tests {
         let blocks = net.blocks();
         let (lv_bias_off, _) = blocks[blocks.len() - 1];
         net.params[lv_bias_off] = 0.8;
+        net.refresh()?;
         let x = Mat::from_fn(5, 3, |_, _| normal(&mut rng));
         let y = Mat::from_fn(5, 2, |_, _| normal(&mut rng));
         let xb = gather(x.as_ref(), 0..5)?;
         let yb = gather(y.as_ref(), 0..5)?;
-        let (_, grad) = net.loss_and_grad(&xb, &yb)?;
+        let (loss, grad) = net.loss_and_grad(&xb, &yb)?;
+        let frozen = net.predict(x.as_ref())?.1;
+        let direct = frozen_beta_nll(&net, &x, &y, beta, &frozen);
+        assert!(
+            (loss - direct).abs() <= 1e-12 * direct.abs().max(1.0),
+            "loss {loss} vs {direct}"
+        );
         let h = 1e-5;
         let mut worst: f64 = 0.0;
         for (off, shape) in &blocks {
@@ -286,15 +347,18 @@ mod tests {
                 let i = off + rng.random_range(0..len);
                 let p0 = net.params[i];
                 net.params[i] = p0 + h;
-                let lp = net.loss_and_grad(&xb, &yb)?.0;
+                net.refresh()?;
+                let lp = frozen_beta_nll(&net, &x, &y, beta, &frozen);
                 net.params[i] = p0 - h;
-                let lm = net.loss_and_grad(&xb, &yb)?.0;
+                net.refresh()?;
+                let lm = frozen_beta_nll(&net, &x, &y, beta, &frozen);
                 net.params[i] = p0;
+                net.refresh()?;
                 let fd = (lp - lm) / (2.0 * h);
                 let rel = (fd - grad[i]).abs() / grad[i].abs().max(fd.abs()).max(1e-4);
                 assert!(
                     rel <= 1e-6,
-                    "param {i} (block at {off}): autograd {} vs fd {fd}",
+                    "beta {beta}, param {i} (block at {off}): autograd {} vs fd {fd}",
                     grad[i]
                 );
                 worst = worst.max(rel);
@@ -302,6 +366,17 @@ mod tests {
         }
         assert!(worst > 0.0);
         Ok(())
+    }
+
+    #[test]
+    fn nll_gradient_matches_central_differences() -> Result<(), ModelError> {
+        check_nll_gradient(0.0)
+    }
+
+    #[test]
+    fn beta_nll_gradient_matches_central_differences_with_frozen_weights() -> Result<(), ModelError> {
+        check_nll_gradient(0.5)?;
+        check_nll_gradient(1.0)
     }
 
     #[test]
