@@ -106,6 +106,38 @@ pub fn gemm(dst: &mut Mat<f64>, add: bool, a: MatRef<'_, f64>, b: MatRef<'_, f64
     clear_upper_registers();
 }
 
+/// `Σ aᵢ bᵢ` with eight independent partial sums: a plain fold is one serial chain of
+/// dependent adds (the compiler may not reorder float sums), ~4 cycles per element; this
+/// vectorizes and pipelines. (Per-column dot products of `W` were a fifth of a latent's
+/// forward pass.)
+#[inline]
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    debug_assert_eq!(a.len(), b.len());
+    let mut acc = [0.0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
+/// `Σ aᵢ` with eight independent partial sums (see [`dot`]).
+#[inline]
+pub fn sum(a: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let ca = a.chunks_exact(8);
+    let tail: f64 = ca.remainder().iter().sum();
+    for x in ca {
+        for k in 0..8 {
+            acc[k] += x[k];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 /// Reverse mode through `L = chol(A)`.
 ///
 /// Given $\bar L$ (only its lower triangle is read), returns the symmetric $\bar A$ with

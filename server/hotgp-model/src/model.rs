@@ -65,10 +65,12 @@ pub enum ResidualScaling {
     /// $\tfrac12[\ln\overline{e_j^2} - \overline{\ln u_j^2} - \ln\overline{(e_j/u_j)^2}]$
     /// ($u$: the NN head's standard deviation). Those are the residuals the GP is fit to,
     /// out-of-fold for the NN, so the test judges the variance head on points it did not
-    /// train on. Measured (bench/quality, 300 GP epochs): scaling every output took
-    /// HalfCheetah-v5's held-out NLL from −7.6 to −10.3 and its 50% coverage from 0.59 to
-    /// 0.52, but Reacher-v5's NLL from −41.8 to −39.2, where the head's standard deviation
-    /// barely tracks the size of the errors (rank correlation 0.05–0.2, vs ~0.4).
+    /// train on. Measured (bench/quality, 300 GP epochs, plain-NLL mean): scaling every
+    /// output took HalfCheetah-v5's held-out NLL from −7.6 to −10.3 and its 50% coverage
+    /// from 0.59 to 0.52, but Reacher-v5's NLL from −41.8 to −39.2, where that head's
+    /// standard deviation barely tracked the size of the errors (rank correlation
+    /// 0.05–0.2, vs ~0.4). Over the β-NLL mean `auto` scales 7 of Reacher-v5's 11
+    /// outputs, and `none` instead costs 5.6 nats/pt (−40.9 vs −46.6).
     #[default]
     Auto,
 }

@@ -20,7 +20,7 @@
 use faer::{Mat, MatRef};
 
 use crate::kernel::{KernelEval, Matern52};
-use crate::linalg::{cholesky_backward, cholesky_jittered, gemm, solve_lower, solve_lower_transpose};
+use crate::linalg::{cholesky_backward, cholesky_jittered, dot, gemm, solve_lower, solve_lower_transpose};
 use crate::ModelError;
 
 /// Parameters of one latent, in constrained form.
@@ -104,10 +104,8 @@ impl Latent {
         for j in 0..b {
             let wc = w.col_as_slice(j);
             let pc = p.col_as_slice(j);
-            mean[j] = wc.iter().zip(&self.m).map(|(a, c)| a * c).sum();
-            let ww: f64 = wc.iter().map(|v| v * v).sum();
-            let pp: f64 = pc.iter().map(|v| v * v).sum();
-            var[j] = self.kernel.scale + var_jitter - ww + pp;
+            mean[j] = dot(wc, &self.m);
+            var[j] = self.kernel.scale + var_jitter - dot(wc, wc) + dot(pc, pc);
         }
         let kl = kl_whitened(&self.m, self.c.as_ref());
         Ok(LatentForward {

@@ -11,7 +11,7 @@
 
 use faer::{Mat, MatRef};
 
-use crate::linalg::gemm;
+use crate::linalg::{dot, gemm, sum};
 
 const SQRT5: f64 = 2.236_067_977_499_79;
 
@@ -161,23 +161,25 @@ impl Matern52 {
         let mut scale_bar = 0.0;
         let mut gr = vec![0.0; n];
         let mut gc = vec![0.0; m];
+        let mut kb_buf = vec![0.0; n];
         for j in 0..m {
-            let kb = k_bar.col(j).try_as_col_major().map(|c| c.as_slice());
+            let kb: &[f64] = match k_bar.col(j).try_as_col_major() {
+                Some(c) => c.as_slice(),
+                None => {
+                    kb_buf.iter_mut().enumerate().for_each(|(i, v)| *v = k_bar[(i, j)]);
+                    &kb_buf
+                }
+            };
             let (kc, pc) = (eval.k.col_as_slice(j), eval.psi.col_as_slice(j));
             let gcol = g.col_as_slice_mut(j);
-            let mut col_sum = 0.0;
-            for i in 0..n {
-                let kbi = match kb {
-                    Some(c) => c[i],
-                    None => k_bar[(i, j)],
-                };
-                let v = kbi * s * pc[i];
-                gcol[i] = v;
-                col_sum += v;
-                gr[i] += v;
-                scale_bar += kbi * kc[i];
+            for ((gi, &kbi), &pi) in gcol.iter_mut().zip(kb).zip(pc) {
+                *gi = kbi * s * pi;
             }
-            gc[j] = col_sum;
+            for (r, &gi) in gr.iter_mut().zip(gcol.iter()) {
+                *r += gi;
+            }
+            gc[j] = sum(gcol);
+            scale_bar += dot(kb, kc);
         }
         let scale_bar = if s != 0.0 { scale_bar / s } else { 0.0 };
         let mut gb = Mat::<f64>::zeros(n, d);
