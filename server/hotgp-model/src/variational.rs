@@ -47,7 +47,8 @@ pub struct LatentForward {
     /// Jitter used in the Cholesky of `K_ZZ`.
     pub jitter: f64,
     kzz: KernelEval,
-    kzx: KernelEval,
+    /// ψ of `K_ZX` (its values live on as `w`, solved in place).
+    kzx_psi: Mat<f64>,
     l: Mat<f64>,
     w: Mat<f64>,
     p: Mat<f64>,
@@ -94,8 +95,7 @@ impl Latent {
         let b = x.nrows();
         let kzz = self.kernel.matrix(self.z.as_ref(), self.z.as_ref(), true);
         let chol = cholesky_jittered(kzz.k.as_ref(), jitter, max_jitter)?;
-        let kzx = self.kernel.matrix(self.z.as_ref(), x, false);
-        let mut w = kzx.k.clone();
+        let KernelEval { k: mut w, psi: kzx_psi } = self.kernel.matrix(self.z.as_ref(), x, false);
         solve_lower(chol.l.as_ref(), &mut w);
         let mut p = Mat::<f64>::zeros(mm, b);
         gemm(&mut p, false, self.c.transpose(), w.as_ref(), 1.0);
@@ -114,7 +114,7 @@ impl Latent {
             kl,
             jitter: chol.jitter,
             kzz,
-            kzx,
+            kzx_psi,
             l: chol.l,
             w,
             p,
@@ -171,6 +171,8 @@ impl Latent {
         }
         gemm(&mut w_bar, true, self.c.as_ref(), pv.as_ref(), 2.0);
         // K̄_ZX = L^{-T} W̄ ;  L̄ = −K̄_ZX Wᵀ
+        // The scale's gradient through K_ZX = L W: Σ K̄ ∘ K_ZX = Σ W̄ ∘ W (K̄ = L^{-T} W̄).
+        let wbar_dot_w: f64 = (0..b).map(|j| dot(w_bar.col_as_slice(j), fw.w.col_as_slice(j))).sum();
         solve_lower_transpose(fw.l.as_ref(), &mut w_bar);
         let kzx_bar = w_bar;
         let mut l_bar = Mat::<f64>::zeros(mm, mm);
@@ -178,7 +180,7 @@ impl Latent {
         let kzz_bar = cholesky_backward(fw.l.as_ref(), l_bar.as_ref());
         let gx = self
             .kernel
-            .backward_first(self.z.as_ref(), x, &fw.kzx, kzx_bar.as_ref());
+            .backward_first(self.z.as_ref(), x, &fw.kzx_psi, kzx_bar.as_ref());
         let gz = self
             .kernel
             .backward(self.z.as_ref(), self.z.as_ref(), &fw.kzz, kzz_bar.as_ref());
@@ -189,7 +191,9 @@ impl Latent {
             }
         }
         // k(x, x) = scale contributes Σ v̄ to the scale.
-        let scale = gx.scale + gz.scale + var_bar.iter().sum::<f64>();
+        let s = self.kernel.scale;
+        let gx_scale = if s != 0.0 { wbar_dot_w / s } else { 0.0 };
+        let scale = gx_scale + gz.scale + var_bar.iter().sum::<f64>();
         let lengthscale = gx.lengthscale.iter().zip(&gz.lengthscale).map(|(a, b)| a + b).collect();
         LatentGrad {
             scale,

@@ -132,26 +132,29 @@ impl Matern52 {
         eval: &KernelEval,
         k_bar: MatRef<'_, f64>,
     ) -> KernelGrad {
-        self.backward_impl(a, b, eval, k_bar, true)
+        self.backward_impl(a, b, Some(&eval.k), &eval.psi, k_bar, true)
     }
 
-    /// [`Self::backward`] without the gradient to `b` (left `0 × D`): the batch inputs of
-    /// `K_ZX` are data, and that GEMM was a tenth of the kernel's backward.
+    /// [`Self::backward`] without the gradient to `b` (left `0 × D`) and without the
+    /// scale's (left 0: it is $\sum ar K \circ K / s$, which a caller holding
+    /// $K = L W$ gets as $\sum ar W \circ W / s$ without keeping `K`). For `K_ZX`,
+    /// whose `b` is the data; that GEMM was a tenth of the kernel's backward.
     pub fn backward_first(
         &self,
         a: MatRef<'_, f64>,
         b: MatRef<'_, f64>,
-        eval: &KernelEval,
+        psi: &Mat<f64>,
         k_bar: MatRef<'_, f64>,
     ) -> KernelGrad {
-        self.backward_impl(a, b, eval, k_bar, false)
+        self.backward_impl(a, b, None, psi, k_bar, false)
     }
 
     fn backward_impl(
         &self,
         a: MatRef<'_, f64>,
         b: MatRef<'_, f64>,
-        eval: &KernelEval,
+        k: Option<&Mat<f64>>,
+        psi: &Mat<f64>,
         k_bar: MatRef<'_, f64>,
         want_b: bool,
     ) -> KernelGrad {
@@ -170,7 +173,7 @@ impl Matern52 {
                     &kb_buf
                 }
             };
-            let (kc, pc) = (eval.k.col_as_slice(j), eval.psi.col_as_slice(j));
+            let pc = psi.col_as_slice(j);
             let gcol = g.col_as_slice_mut(j);
             for ((gi, &kbi), &pi) in gcol.iter_mut().zip(kb).zip(pc) {
                 *gi = kbi * s * pi;
@@ -179,7 +182,9 @@ impl Matern52 {
                 *r += gi;
             }
             gc[j] = sum(gcol);
-            scale_bar += dot(kb, kc);
+            if let Some(k) = k {
+                scale_bar += dot(kb, k.col_as_slice(j));
+            }
         }
         let scale_bar = if s != 0.0 { scale_bar / s } else { 0.0 };
         let mut gb = Mat::<f64>::zeros(n, d);
