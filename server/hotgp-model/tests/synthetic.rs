@@ -116,4 +116,13 @@ fn fitted_model_is_calibrated_and_couples_reward_to_state_as_the_task_does() {
     corrupt[0] ^= 0xff;
     assert!(HotGpModel::from_bytes(&corrupt).is_err());
     assert!(HotGpModel::from_bytes(&bytes[..bytes.len() - 3]).is_err());
+    // A format-2 snapshot (before `mlp.nll_beta`) is refused with a message naming it,
+    // rather than decoded positionally into the wrong fields.
+    let mut old = bytes.clone();
+    old[8..12].copy_from_slice(&2u32.to_le_bytes());
+    match HotGpModel::from_bytes(&old) {
+        Err(hotgp_model::ModelError::Snapshot(msg)) => assert!(msg.contains("format 2"), "{msg}"),
+        Err(e) => panic!("wrong error for a format-2 snapshot: {e}"),
+        Ok(_) => panic!("a format-2 snapshot decoded"),
+    }
 }
