@@ -369,6 +369,36 @@ mod tests {
     }
 
     #[test]
+    fn two_thread_batch_gradient_equals_one_pass() -> Result<(), ModelError> {
+        let cfg = MlpConfig {
+            hidden: 16,
+            layers: 2,
+            ..MlpConfig::default()
+        };
+        let net = GaussianMlp::new(3, 2, &cfg, 7)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = 2 * MIN_SPLIT_ROWS + 9; // odd, so the halves differ in size
+        let x = Mat::from_fn(n, 3, |_, _| normal(&mut rng));
+        let y = Mat::from_fn(n, 2, |_, _| normal(&mut rng));
+        let rows: Vec<usize> = (0..n).rev().collect();
+        // Two workers even on a one-core machine, so the split path is the one tested.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .map_err(|e| ModelError::Network(e.to_string()))?;
+        let (l1, g1) = pool.install(|| net.batch_loss_and_grad(x.as_ref(), y.as_ref(), &rows))?;
+        let xb = gather(x.as_ref(), rows.iter().copied())?;
+        let yb = gather(y.as_ref(), rows.iter().copied())?;
+        let (l0, g0) = net.loss_and_grad(&xb, &yb)?;
+        assert!((l1 - l0).abs() <= 1e-13 * l0.abs().max(1.0), "loss {l1} vs {l0}");
+        let scale = g0.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for (a, b) in g1.iter().zip(&g0) {
+            assert!((a - b).abs() <= 1e-12 * scale, "gradient {a} vs {b}");
+        }
+        Ok(())
+    }
+
+    #[test]
     fn nll_gradient_matches_central_differences() -> Result<(), ModelError> {
         check_nll_gradient(0.0)
     }
