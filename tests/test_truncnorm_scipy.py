@@ -23,7 +23,6 @@ Rust 4e-12, scipy 1e-12 against mpmath at q_lo = 0.999999), so it is compared at
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -31,9 +30,6 @@ from typing import Any
 import numpy as np
 import pytest
 from scipy import special, stats
-
-REPO = Path(__file__).resolve().parents[1]
-BINARY = REPO / "target" / "release" / "hotgp-tool"
 
 BANDS: list[tuple[float, float]] = [
     (0.1, 1.0),
@@ -68,16 +64,13 @@ PROBS: list[float] = [
 
 
 @pytest.fixture(scope="session")
-def tool() -> Path:
-    """The release binary, built once per session (cargo is a no-op when up to date)."""
-    if os.environ.get("HOTGP_SKIP_BUILD") != "1":
-        subprocess.run(
-            ["cargo", "build", "--release", "-p", "hotgp-tool"],
-            cwd=REPO,
-            check=True,
-        )
-    assert BINARY.exists(), f"{BINARY} not built"
-    return BINARY
+def tool(hotgp_tool: Path) -> Path:
+    """The release binary from ``conftest.hotgp_tool`` (``HOTGP_TOOL``, else built once).
+
+    This used to run its own ``cargo build -p hotgp-tool``, ignoring ``HOTGP_TOOL``; in CI,
+    after ``cargo build --workspace``, that rebuilt a dozen crates with other features.
+    """
+    return hotgp_tool
 
 
 def run_truncnorm(
