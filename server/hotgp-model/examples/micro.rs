@@ -22,6 +22,24 @@ fn main() {
         "kernel {m}x{b}: {:.3} ms",
         t0.elapsed().as_secs_f64() * 1e3 / reps as f64
     );
+    // Distances alone, then with the Matérn fill (k and ψ), into reused buffers.
+    let (mut kb, mut psi) = (Mat::<f64>::new(), Mat::<f64>::new());
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        k.sq_dist_into(z.as_ref(), x.as_ref(), false, &mut kb);
+    }
+    let t_dist = t0.elapsed().as_secs_f64() / reps as f64;
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        k.matrix_into(z.as_ref(), x.as_ref(), false, &mut kb, &mut psi);
+    }
+    let t_all = t0.elapsed().as_secs_f64() / reps as f64;
+    println!(
+        "sq_dist {m}x{b}: {:.3} ms; with fill: {:.3} ms ({:.2} ns per entry for the fill)",
+        t_dist * 1e3,
+        t_all * 1e3,
+        (t_all - t_dist) * 1e9 / (m * b) as f64
+    );
     let kzz = k.matrix(z.as_ref(), z.as_ref(), true).k;
     let t0 = Instant::now();
     for _ in 0..reps {

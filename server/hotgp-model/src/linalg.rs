@@ -155,6 +155,18 @@ pub fn cholesky_backward(l: MatRef<'_, f64>, l_bar: MatRef<'_, f64>) -> Mat<f64>
     }
     let mut p = Mat::<f64>::zeros(n, n);
     gemm(&mut p, false, l.transpose(), lbar.as_ref(), 1.0);
+    cholesky_backward_from_product(l, &mut p);
+    p
+}
+
+/// [`cholesky_backward`] given $P = L^\top \bar L$ instead of $\bar L$ (only the lower
+/// triangle of `p` is read); $\bar A$ replaces `p`.
+///
+/// $\bar L$ may be given whole, upper part included: $L^\top$ is upper triangular, so the
+/// strictly upper part of $\bar L$ contributes nothing to the lower triangle of
+/// $L^\top \bar L$. A caller that knows $L^\top \bar L$ in closed form skips the product.
+pub fn cholesky_backward_from_product(l: MatRef<'_, f64>, p: &mut Mat<f64>) {
+    let n = l.nrows();
     for j in 0..n {
         p[(j, j)] *= 0.5;
         for i in 0..j {
@@ -162,16 +174,22 @@ pub fn cholesky_backward(l: MatRef<'_, f64>, l_bar: MatRef<'_, f64>) -> Mat<f64>
         }
     }
     // S = L^{-T} P L^{-1}: solve Lᵀ X = P, then S = X L^{-1} ⇔ Sᵀ = L^{-T} Xᵀ.
-    solve_lower_transpose(l, &mut p);
-    let mut st = p.transpose().to_owned();
-    solve_lower_transpose(l, &mut st);
-    let mut out = Mat::<f64>::zeros(n, n);
+    solve_lower_transpose(l, p);
     for j in 0..n {
-        for i in 0..n {
-            out[(i, j)] = 0.5 * (st[(i, j)] + st[(j, i)]);
+        for i in j + 1..n {
+            let (a, b) = (p[(i, j)], p[(j, i)]);
+            p[(i, j)] = b;
+            p[(j, i)] = a;
         }
     }
-    out
+    solve_lower_transpose(l, p);
+    for j in 0..n {
+        for i in j + 1..n {
+            let v = 0.5 * (p[(i, j)] + p[(j, i)]);
+            p[(i, j)] = v;
+            p[(j, i)] = v;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -221,6 +239,31 @@ mod tests {
                 let fd = (f(&ap) - f(&am)) / (2.0 * h);
                 let an = if i == j { g[(i, i)] } else { 2.0 * g[(i, j)] };
                 assert!((fd - an).abs() < 1e-7 * (1.0 + fd.abs()), "({i},{j}) fd {fd} an {an}");
+            }
+        }
+    }
+
+    /// The ELBO passes `Lᵀ L̄` for a full `L̄` (upper part nonzero); the result must
+    /// equal the backward pass of the lower part alone (checked by finite differences
+    /// above).
+    #[test]
+    fn cholesky_backward_from_product_ignores_the_upper_part_of_l_bar() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let n = 7;
+        let a = random_spd(n, &mut rng);
+        let l = cholesky_jittered(a.as_ref(), 0.0, 0.0).unwrap().l;
+        let full = Mat::<f64>::from_fn(n, n, |_, _| rng.random::<f64>() - 0.5);
+        let expect = cholesky_backward(l.as_ref(), full.as_ref());
+        let mut p = Mat::<f64>::zeros(n, n);
+        gemm(&mut p, false, l.transpose(), full.as_ref(), 1.0);
+        cholesky_backward_from_product(l.as_ref(), &mut p);
+        let scale = expect
+            .col_iter()
+            .flat_map(|c| c.iter().map(|v| v.abs()).collect::<Vec<_>>())
+            .fold(0.0, f64::max);
+        for j in 0..n {
+            for i in 0..n {
+                assert!((p[(i, j)] - expect[(i, j)]).abs() <= 1e-12 * scale, "({i},{j})");
             }
         }
     }

@@ -5,6 +5,7 @@
 //! * L-BFGS (Nocedal & Wright, 2006, Alg. 7.4, two-loop recursion) for deterministic
 //!   full-batch objectives, where it needs far fewer gradient evaluations than Adam.
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// Adam state; it persists across fits so warm starts keep their moments.
@@ -56,12 +57,27 @@ impl Adam {
         let b1t = 1.0 - self.beta1.powi(self.step as i32);
         let b2t = 1.0 - self.beta2.powi(self.step as i32);
         let step_size = self.lr / b1t;
-        for i in 0..params.len() {
-            let g = grad[i];
-            self.m[i] = self.beta1 * self.m[i] + (1.0 - self.beta1) * g;
-            self.v[i] = self.beta2 * self.v[i] + (1.0 - self.beta2) * g * g;
-            let denom = (self.v[i] / b2t).sqrt() + self.eps;
-            params[i] -= step_size * self.m[i] / denom;
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
+        // Element-wise, so chunking over threads changes no result; zipped slices (no
+        // bounds checks) let it vectorize. Serial, it was ~3% of a 224k-parameter ELBO
+        // step, all of it outside the per-latent parallel part.
+        type Chunk<'a> = ((&'a mut [f64], &'a [f64]), (&'a mut [f64], &'a mut [f64]));
+        let body = |((p, g), (m, v)): Chunk<'_>| {
+            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *p -= step_size * *m / ((*v / b2t).sqrt() + eps);
+            }
+        };
+        const CHUNK: usize = 1 << 14;
+        if params.len() <= CHUNK {
+            body(((params, grad), (&mut self.m, &mut self.v)));
+        } else {
+            params
+                .par_chunks_mut(CHUNK)
+                .zip(grad.par_chunks(CHUNK))
+                .zip(self.m.par_chunks_mut(CHUNK).zip(self.v.par_chunks_mut(CHUNK)))
+                .for_each(body);
         }
     }
 }

@@ -9,18 +9,21 @@
 //! * $\mathrm{KL}(q(v)\,\Vert\,\mathcal N(0, I)) =
 //!   \tfrac12(\lVert C\rVert_F^2 + m^\top m - M - 2\sum_i \ln|C_{ii}|)$.
 //!
-//! The backward pass is written by hand: with upstream $\bar\mu, \bar\sigma^2$ and
-//! $P = C^\top W$,
-//! $\bar m = W\bar\mu$, $\bar W = m\bar\mu^\top - 2W\operatorname{diag}(\bar\sigma^2) +
-//! 2CP\operatorname{diag}(\bar\sigma^2)$, $\bar C = 2W\operatorname{diag}(\bar\sigma^2)P^\top$
-//! (lower part), $\bar K_{ZX} = L^{-\top}\bar W$, $\bar L = -\bar K_{ZX} W^\top$, then
-//! through the Cholesky ([`crate::linalg::cholesky_backward`]) and the kernel.
-//! Cost per latent and batch of B: $O(M^2 B + M^3 + MBD)$.
+//! With $U = CC^\top - I$ the variance is $\sigma^2_b = k(x_b, x_b) + w_b^\top U w_b$,
+//! and the pass keeps $Y = UW$. The backward pass is written by hand: with upstream
+//! $\bar\mu, \bar\sigma^2$,
+//! $\bar m = W\bar\mu$, $\bar W = m\bar\mu^\top + 2Y\operatorname{diag}(\bar\sigma^2)$,
+//! $\bar U = W\operatorname{diag}(\bar\sigma^2)W^\top$, $\bar C = 2\bar U C$ (lower part),
+//! $\bar K_{ZX} = L^{-\top}\bar W$, and through the Cholesky with
+//! $L^\top\bar L = -\bar W W^\top = -(m\,(W\bar\mu)^\top + 2U\bar U)$, an `M × M` product
+//! (see [`crate::linalg::cholesky_backward_from_product`]); then through the kernel.
+//! Cost per latent and batch of B: four `M × M × B` products (two of them triangular
+//! solves), $O(M^3 + MBD)$ besides.
 
 use faer::{Mat, MatRef};
 
-use crate::kernel::{KernelEval, Matern52};
-use crate::linalg::{cholesky_backward, cholesky_jittered, dot, gemm, solve_lower, solve_lower_transpose};
+use crate::kernel::{ensure_shape, KernelEval, Matern52};
+use crate::linalg::{cholesky_backward_from_product, cholesky_jittered, dot, gemm, solve_lower, solve_lower_transpose};
 use crate::ModelError;
 
 /// Parameters of one latent, in constrained form.
@@ -36,7 +39,8 @@ pub struct Latent {
     pub c: Mat<f64>,
 }
 
-/// What the forward pass keeps for the backward pass.
+/// What the forward pass keeps for the backward pass. Its buffers are reused by
+/// [`Latent::forward_into`] when the shapes repeat, as they do across training steps.
 pub struct LatentForward {
     /// Marginal means at the batch.
     pub mean: Vec<f64>,
@@ -50,8 +54,41 @@ pub struct LatentForward {
     /// ψ of `K_ZX` (its values live on as `w`, solved in place).
     kzx_psi: Mat<f64>,
     l: Mat<f64>,
+    /// `C Cᵀ − I`.
+    u: Mat<f64>,
     w: Mat<f64>,
-    p: Mat<f64>,
+    /// `U W`; the backward pass turns it into W̄, then K̄_ZX, in place.
+    y: Mat<f64>,
+    /// `M × B` and `M × M` scratch for the backward pass.
+    scratch: Mat<f64>,
+    u_bar: Mat<f64>,
+    wbar_wt: Mat<f64>,
+    /// Set by the forward pass, cleared by the backward pass (which consumes `y`).
+    fresh: bool,
+}
+
+impl Default for LatentForward {
+    fn default() -> Self {
+        Self {
+            mean: Vec::new(),
+            var: Vec::new(),
+            kl: 0.0,
+            jitter: 0.0,
+            kzz: KernelEval {
+                k: Mat::new(),
+                psi: Mat::new(),
+            },
+            kzx_psi: Mat::new(),
+            l: Mat::new(),
+            u: Mat::new(),
+            w: Mat::new(),
+            y: Mat::new(),
+            scratch: Mat::new(),
+            u_bar: Mat::new(),
+            wbar_wt: Mat::new(),
+            fresh: false,
+        }
+    }
 }
 
 /// Gradients with respect to one latent's constrained parameters.
@@ -91,75 +128,97 @@ impl Latent {
         max_jitter: f64,
         var_jitter: f64,
     ) -> Result<LatentForward, ModelError> {
+        let mut out = LatentForward::default();
+        self.forward_into(x, jitter, max_jitter, var_jitter, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Self::forward`] into `out`, reusing its buffers.
+    pub fn forward_into(
+        &self,
+        x: MatRef<'_, f64>,
+        jitter: f64,
+        max_jitter: f64,
+        var_jitter: f64,
+        out: &mut LatentForward,
+    ) -> Result<(), ModelError> {
         let mm = self.num_inducing();
         let b = x.nrows();
-        let kzz = self.kernel.matrix(self.z.as_ref(), self.z.as_ref(), true);
-        let chol = cholesky_jittered(kzz.k.as_ref(), jitter, max_jitter)?;
-        let KernelEval { k: mut w, psi: kzx_psi } = self.kernel.matrix(self.z.as_ref(), x, false);
-        solve_lower(chol.l.as_ref(), &mut w);
-        let mut p = Mat::<f64>::zeros(mm, b);
-        gemm(&mut p, false, self.c.transpose(), w.as_ref(), 1.0);
-        let mut mean = vec![0.0; b];
-        let mut var = vec![0.0; b];
-        for j in 0..b {
-            let wc = w.col_as_slice(j);
-            let pc = p.col_as_slice(j);
-            mean[j] = dot(wc, &self.m);
-            var[j] = self.kernel.scale + var_jitter - dot(wc, wc) + dot(pc, pc);
+        out.fresh = false;
+        let z = self.z.as_ref();
+        self.kernel.matrix_into(z, z, true, &mut out.kzz.k, &mut out.kzz.psi);
+        let chol = cholesky_jittered(out.kzz.k.as_ref(), jitter, max_jitter)?;
+        out.l = chol.l;
+        out.jitter = chol.jitter;
+        self.kernel.matrix_into(z, x, false, &mut out.w, &mut out.kzx_psi);
+        solve_lower(out.l.as_ref(), &mut out.w);
+        // U = C Cᵀ − I, made exactly symmetric (the GEMM is not bit-symmetric).
+        ensure_shape(&mut out.u, mm, mm);
+        gemm(&mut out.u, false, self.c.as_ref(), self.c.transpose(), 1.0);
+        for j in 0..mm {
+            out.u[(j, j)] -= 1.0;
+            for i in j + 1..mm {
+                let v = 0.5 * (out.u[(i, j)] + out.u[(j, i)]);
+                out.u[(i, j)] = v;
+                out.u[(j, i)] = v;
+            }
         }
-        let kl = kl_whitened(&self.m, self.c.as_ref());
-        Ok(LatentForward {
-            mean,
-            var,
-            kl,
-            jitter: chol.jitter,
-            kzz,
-            kzx_psi,
-            l: chol.l,
-            w,
-            p,
-        })
+        ensure_shape(&mut out.y, mm, b);
+        gemm(&mut out.y, false, out.u.as_ref(), out.w.as_ref(), 1.0);
+        out.mean.resize(b, 0.0);
+        out.var.resize(b, 0.0);
+        let base = self.kernel.scale + var_jitter;
+        for j in 0..b {
+            let wc = out.w.col_as_slice(j);
+            out.mean[j] = dot(wc, &self.m);
+            out.var[j] = base + dot(wc, out.y.col_as_slice(j));
+        }
+        out.kl = kl_whitened(&self.m, self.c.as_ref());
+        out.fresh = true;
+        Ok(())
     }
 
     /// Backward pass: `mean_bar`, `var_bar` are the gradients of the objective w.r.t. the
-    /// batch means and variances, `kl_bar` its derivative w.r.t. the KL term.
+    /// batch means and variances, `kl_bar` its derivative w.r.t. the KL term. It consumes
+    /// the forward pass's `Y` in place, so each forward pass supports one backward pass.
+    ///
+    /// # Panics
+    /// If `fw` was not filled by a forward pass since its last backward pass.
     pub fn backward(
         &self,
         x: MatRef<'_, f64>,
-        fw: &LatentForward,
+        fw: &mut LatentForward,
         mean_bar: &[f64],
         var_bar: &[f64],
         kl_bar: f64,
     ) -> LatentGrad {
+        assert!(fw.fresh, "Latent::backward needs a fresh forward pass");
+        fw.fresh = false;
         let mm = self.num_inducing();
         let b = x.nrows();
-        // m̄ = W μ̄ (+ KL part)
-        let mut m_bar: Vec<f64> = (0..mm).map(|i| kl_bar * self.m[i]).collect();
-        for j in 0..b {
-            let wc = fw.w.col_as_slice(j);
-            for i in 0..mm {
-                m_bar[i] += wc[i] * mean_bar[j];
-            }
-        }
-        // W diag(v̄), P diag(v̄) and W̄ = m μ̄ᵀ − 2 W diag(v̄) (+ 2 C P diag(v̄) below),
-        // column by column (contiguous, vectorizable).
-        let mut wv = fw.w.clone();
-        let mut pv = fw.p.clone();
-        let mut w_bar = Mat::<f64>::zeros(mm, b);
+        // W μ̄ (for m̄ = W μ̄ + KL part), T = W diag(v̄) into scratch, and
+        // W̄ = m μ̄ᵀ + 2 Y diag(v̄) in place of Y: one pass over the columns.
+        let mut w_mu = vec![0.0; mm];
+        ensure_shape(&mut fw.scratch, mm, b);
         for j in 0..b {
             let (vb, mb) = (var_bar[j], mean_bar[j]);
-            let wvc = wv.col_as_slice_mut(j);
-            wvc.iter_mut().for_each(|v| *v *= vb);
-            pv.col_as_slice_mut(j).iter_mut().for_each(|v| *v *= vb);
-            for ((o, &wvi), &mi) in w_bar.col_as_slice_mut(j).iter_mut().zip(wvc.iter()).zip(&self.m) {
-                *o = mi * mb - 2.0 * wvi;
+            let wc = fw.w.col_as_slice(j);
+            for ((o, t), &wi) in w_mu.iter_mut().zip(fw.scratch.col_as_slice_mut(j)).zip(wc) {
+                *o += wi * mb;
+                *t = wi * vb;
+            }
+            for (yi, &mi) in fw.y.col_as_slice_mut(j).iter_mut().zip(&self.m) {
+                *yi = mi * mb + 2.0 * vb * *yi;
             }
         }
-        // C̄ = 2 W diag(v̄) Pᵀ, lower part, plus the KL gradient C − diag(1/C_ii). (faer's
-        // triangular products, half the flops here and for C P below, ran slower at
-        // M = 100 than these dense GEMMs: 22.8–24.7 vs 20.8–21.8 ms per ELBO step.)
+        let m_bar: Vec<f64> = (0..mm).map(|i| kl_bar * self.m[i] + w_mu[i]).collect();
+        // Ū = W diag(v̄) Wᵀ.
+        ensure_shape(&mut fw.u_bar, mm, mm);
+        let u_bar = &mut fw.u_bar;
+        gemm(u_bar, false, fw.scratch.as_ref(), fw.w.transpose(), 1.0);
+        // C̄ = 2 Ū C, lower part, plus the KL gradient C − diag(1/C_ii).
         let mut c_bar = Mat::<f64>::zeros(mm, mm);
-        gemm(&mut c_bar, false, wv.as_ref(), fw.p.transpose(), 2.0);
+        gemm(&mut c_bar, false, u_bar.as_ref(), self.c.as_ref(), 2.0);
         for j in 0..mm {
             for i in 0..j {
                 c_bar[(i, j)] = 0.0;
@@ -169,18 +228,29 @@ impl Latent {
             }
             c_bar[(j, j)] -= kl_bar / self.c[(j, j)];
         }
-        gemm(&mut w_bar, true, self.c.as_ref(), pv.as_ref(), 2.0);
-        // K̄_ZX = L^{-T} W̄ ;  L̄ = −K̄_ZX Wᵀ
-        // The scale's gradient through K_ZX = L W: Σ K̄ ∘ K_ZX = Σ W̄ ∘ W (K̄ = L^{-T} W̄).
-        let wbar_dot_w: f64 = (0..b).map(|j| dot(w_bar.col_as_slice(j), fw.w.col_as_slice(j))).sum();
-        solve_lower_transpose(fw.l.as_ref(), &mut w_bar);
-        let kzx_bar = w_bar;
-        let mut l_bar = Mat::<f64>::zeros(mm, mm);
-        gemm(&mut l_bar, false, kzx_bar.as_ref(), fw.w.transpose(), -1.0);
-        let kzz_bar = cholesky_backward(fw.l.as_ref(), l_bar.as_ref());
+        // W̄ Wᵀ = m (W μ̄)ᵀ + 2 U Ū: an M × M × M product instead of M × B × M.
+        ensure_shape(&mut fw.wbar_wt, mm, mm);
+        let wbar_wt = &mut fw.wbar_wt;
+        gemm(wbar_wt, false, fw.u.as_ref(), u_bar.as_ref(), 2.0);
+        for j in 0..mm {
+            for i in 0..mm {
+                wbar_wt[(i, j)] += self.m[i] * w_mu[j];
+            }
+        }
+        // The scale's gradient through K_ZX = L W: Σ K̄ ∘ K_ZX = Σ W̄ ∘ W = tr(W̄ Wᵀ).
+        let wbar_dot_w: f64 = (0..mm).map(|i| wbar_wt[(i, i)]).sum();
+        // K̄_ZX = L^{-T} W̄, in place; through the Cholesky with Lᵀ L̄ = −W̄ Wᵀ.
+        solve_lower_transpose(fw.l.as_ref(), &mut fw.y);
+        for j in 0..mm {
+            for i in j..mm {
+                wbar_wt[(i, j)] = -wbar_wt[(i, j)];
+            }
+        }
+        cholesky_backward_from_product(fw.l.as_ref(), wbar_wt);
+        let kzz_bar = &fw.wbar_wt;
         let gx = self
             .kernel
-            .backward_first(self.z.as_ref(), x, &fw.kzx_psi, kzx_bar.as_ref());
+            .backward_first(self.z.as_ref(), x, &fw.kzx_psi, fw.y.as_ref(), &mut fw.scratch);
         let gz = self
             .kernel
             .backward(self.z.as_ref(), self.z.as_ref(), &fw.kzz, kzz_bar.as_ref());

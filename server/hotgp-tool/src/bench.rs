@@ -11,7 +11,7 @@ use faer::Mat;
 use hotgp_model::kernel::Matern52;
 use hotgp_model::likelihood::Noise;
 use hotgp_model::linalg::{cholesky_jittered, solve_lower};
-use hotgp_model::lmc::{elbo, GpParams, GpPredictor, Jitter, Layout};
+use hotgp_model::lmc::{elbo_in, ElboWorkspace, GpParams, GpPredictor, Jitter, Layout};
 use hotgp_model::model::{Dims, HotGpModel, ModelConfig};
 use hotgp_model::normalize::Transitions;
 use hotgp_model::optim::Adam;
@@ -175,9 +175,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let mut adam = Adam::new(l.len(), 5e-3);
         let mut grad = vec![0.0; l.len()];
         let mut times = Vec::new();
+        // As the fit loop does: buffers kept across steps.
+        let mut ws = ElboWorkspace::default();
         for rep in 0..25 {
             let t0 = Instant::now();
-            elbo(&p, xb.as_ref(), y.as_ref(), 1000.0, jit, Some(&mut grad))?;
+            elbo_in(&mut ws, &p, xb.as_ref(), y.as_ref(), 1000.0, jit, Some(&mut grad))?;
             adam.step(&mut p.flat, &grad);
             if rep >= 5 {
                 times.push(t0.elapsed().as_secs_f64());

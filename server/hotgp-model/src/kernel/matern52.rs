@@ -54,6 +54,15 @@ impl Matern52 {
     /// by $|a|^2 + |b|^2 - 2ab^\top$ (one GEMM), clamped at 0. With `same`, `a` and `b`
     /// are the same points and the diagonal is set to exactly 0.
     pub fn sq_dist(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>, same: bool) -> Mat<f64> {
+        let mut r2 = Mat::new();
+        self.sq_dist_into(a, b, same, &mut r2);
+        r2
+    }
+
+    /// [`Self::sq_dist`] into `out`, whose storage is reused when it already has the
+    /// shape (training steps repeat the same shapes; fresh zeroed matrices were ~10% of
+    /// an ELBO step in `memset` and page faults).
+    pub fn sq_dist_into(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>, same: bool, out: &mut Mat<f64>) {
         let d = self.dim();
         assert_eq!(a.ncols(), d, "kernel input dimension");
         assert_eq!(b.ncols(), d, "kernel input dimension");
@@ -66,8 +75,10 @@ impl Matern52 {
         let nb: Vec<f64> = (0..b.nrows())
             .map(|j| (0..d).map(|k| bs[(j, k)].powi(2)).sum())
             .collect();
-        let mut r2 = Mat::<f64>::zeros(a.nrows(), b.nrows());
-        gemm(&mut r2, false, as_.as_ref(), bs.transpose(), -2.0);
+        ensure_shape(out, a.nrows(), b.nrows());
+        let r2 = out;
+        // Replace, so the buffer's old contents are never read.
+        gemm(r2, false, as_.as_ref(), bs.transpose(), -2.0);
         for j in 0..b.nrows() {
             let col = r2.col_as_slice_mut(j);
             for (i, v) in col.iter_mut().enumerate() {
@@ -83,13 +94,29 @@ impl Matern52 {
                 }
             }
         }
-        r2
     }
 
     /// The kernel matrix `k(a, b)` and $\psi$ for the backward pass.
     pub fn matrix(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>, same: bool) -> KernelEval {
-        let mut k = self.sq_dist(a, b, same);
-        let mut psi = Mat::<f64>::zeros(k.nrows(), k.ncols());
+        let mut ev = KernelEval {
+            k: Mat::new(),
+            psi: Mat::new(),
+        };
+        self.matrix_into(a, b, same, &mut ev.k, &mut ev.psi);
+        ev
+    }
+
+    /// [`Self::matrix`] into reused buffers (see [`Self::sq_dist_into`]).
+    pub fn matrix_into(
+        &self,
+        a: MatRef<'_, f64>,
+        b: MatRef<'_, f64>,
+        same: bool,
+        k: &mut Mat<f64>,
+        psi: &mut Mat<f64>,
+    ) {
+        self.sq_dist_into(a, b, same, k);
+        ensure_shape(psi, k.nrows(), k.ncols());
         for j in 0..k.ncols() {
             let op = Fill {
                 r2: k.col_as_slice_mut(j),
@@ -98,7 +125,6 @@ impl Matern52 {
             };
             pulp::Arch::new().dispatch(op);
         }
-        KernelEval { k, psi }
     }
 
     /// The kernel matrix alone (prediction path: skips $\psi$).
@@ -132,21 +158,24 @@ impl Matern52 {
         eval: &KernelEval,
         k_bar: MatRef<'_, f64>,
     ) -> KernelGrad {
-        self.backward_impl(a, b, Some(&eval.k), &eval.psi, k_bar, true)
+        let mut g = Mat::new();
+        self.backward_impl(a, b, Some(&eval.k), &eval.psi, k_bar, &mut g)
     }
 
     /// [`Self::backward`] without the gradient to `b` (left `0 × D`) and without the
     /// scale's (left 0: it is $\sum ar K \circ K / s$, which a caller holding
     /// $K = L W$ gets as $\sum ar W \circ W / s$ without keeping `K`). For `K_ZX`,
-    /// whose `b` is the data; that GEMM was a tenth of the kernel's backward.
+    /// whose `b` is the data; that GEMM was a tenth of the kernel's backward. `scratch`
+    /// is overwritten (its storage is reused when it has the shape of `k_bar`).
     pub fn backward_first(
         &self,
         a: MatRef<'_, f64>,
         b: MatRef<'_, f64>,
         psi: &Mat<f64>,
         k_bar: MatRef<'_, f64>,
+        scratch: &mut Mat<f64>,
     ) -> KernelGrad {
-        self.backward_impl(a, b, None, psi, k_bar, false)
+        self.backward_impl(a, b, None, psi, k_bar, scratch)
     }
 
     fn backward_impl(
@@ -156,11 +185,14 @@ impl Matern52 {
         k: Option<&Mat<f64>>,
         psi: &Mat<f64>,
         k_bar: MatRef<'_, f64>,
-        want_b: bool,
+        g: &mut Mat<f64>,
     ) -> KernelGrad {
         let (n, m, d) = (a.nrows(), b.nrows(), self.dim());
         let s = self.scale;
-        let mut g = Mat::<f64>::zeros(n, m);
+        // With `k` given: the full backward pass (also to `b` and the scale).
+        let want_b = k.is_some();
+        // Every entry of G is written below before it is read.
+        ensure_shape(g, n, m);
         let mut scale_bar = 0.0;
         let mut gr = vec![0.0; n];
         let mut gc = vec![0.0; m];
@@ -223,9 +255,19 @@ impl Matern52 {
     }
 }
 
+/// Give `m` the shape `nrows × ncols`, keeping its storage (and stale contents) when it
+/// already has it; callers overwrite every entry.
+pub(crate) fn ensure_shape(m: &mut Mat<f64>, nrows: usize, ncols: usize) {
+    if m.nrows() != nrows || m.ncols() != ncols {
+        *m = Mat::zeros(nrows, ncols);
+    }
+}
+
 /// Turns squared distances into kernel values (and optionally $\psi$) in place. Runs
-/// under pulp's runtime ISA dispatch so the loop, with its branch-free [`exp_neg`], is
-/// vectorized for the CPU at hand (AVX-512/AVX2) instead of calling libm per element.
+/// under pulp's runtime ISA dispatch so the loop, with the crate's branch-free `exp`, is
+/// vectorized for the CPU at hand (AVX-512/AVX2, both with FMA) instead of calling libm
+/// per element. (On a CPU without FMA pulp runs the scalar path, where `mul_add` is a
+/// correct but slow libm call.)
 struct Fill<'a> {
     r2: &'a mut [f64],
     psi: Option<&'a mut [f64]>,
@@ -242,26 +284,21 @@ impl pulp::WithSimd for Fill<'_> {
             Some(psi) => {
                 for (kv, pv) in self.r2.iter_mut().zip(psi.iter_mut()) {
                     let r = kv.sqrt();
-                    let e = exp_neg(SQRT5 * r);
-                    let t = 1.0 + SQRT5 * r;
+                    let e = crate::vexp::exp_fused(-SQRT5 * r);
+                    let t = SQRT5.mul_add(r, 1.0);
                     *pv = (5.0 / 3.0) * t * e;
-                    *kv = s * (t + (5.0 / 3.0) * r * r) * e;
+                    *kv = s * ((5.0 / 3.0) * r).mul_add(r, t) * e;
                 }
             }
             None => {
                 for kv in self.r2.iter_mut() {
                     let r = kv.sqrt();
-                    *kv = s * (1.0 + SQRT5 * r + (5.0 / 3.0) * r * r) * exp_neg(SQRT5 * r);
+                    let t = SQRT5.mul_add(r, 1.0);
+                    *kv = s * ((5.0 / 3.0) * r).mul_add(r, t) * crate::vexp::exp_fused(-SQRT5 * r);
                 }
             }
         }
     }
-}
-
-/// $e^{-x}$ through the crate's vectorizable `exp` (no libm call per element).
-#[inline(always)]
-fn exp_neg(x: f64) -> f64 {
-    crate::vexp::exp(-x)
 }
 
 #[cfg(test)]

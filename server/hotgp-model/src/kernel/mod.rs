@@ -7,4 +7,5 @@
 
 mod matern52;
 
+pub(crate) use matern52::ensure_shape;
 pub use matern52::{KernelEval, KernelGrad, Matern52};

@@ -48,11 +48,31 @@ pub struct Jitter {
     pub output: f64,
 }
 
+/// Buffers an optimizer loop keeps across ELBO evaluations ([`elbo_in`]): each latent's
+/// forward-pass matrices, reused while the batch shape repeats.
+#[derive(Default)]
+pub struct ElboWorkspace {
+    fwd: Vec<LatentForward>,
+}
+
 /// Evaluate the ELBO at the rows of `x` (`B × D`) with targets `y` (`B × T`).
 ///
 /// If `grad` is given (length = `params.layout.len()`), it receives the gradient of the
 /// **loss** $-\mathcal L$ with respect to the flat (raw) parameters.
 pub fn elbo(
+    params: &GpParams,
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    num_data: f64,
+    jitter: Jitter,
+    grad: Option<&mut [f64]>,
+) -> Result<ElboValue, ModelError> {
+    elbo_in(&mut ElboWorkspace::default(), params, x, y, num_data, jitter, grad)
+}
+
+/// [`elbo`] with buffers kept in `ws` between calls.
+pub fn elbo_in(
+    ws: &mut ElboWorkspace,
     params: &GpParams,
     x: MatRef<'_, f64>,
     y: MatRef<'_, f64>,
@@ -66,10 +86,11 @@ pub fn elbo(
     assert_eq!(y.ncols(), t, "targets columns");
     assert_eq!(x.ncols(), l.d, "input columns");
     let latents: Vec<_> = (0..qn).map(|q| params.latent(q)).collect();
-    let fwd: Vec<LatentForward> = latents
-        .par_iter()
-        .map(|lat| lat.forward(x, jitter.kzz, jitter.max, jitter.latent))
-        .collect::<Result<_, _>>()?;
+    ws.fwd.resize_with(qn, LatentForward::default);
+    let fwd = &mut ws.fwd;
+    fwd.par_iter_mut()
+        .zip(latents.par_iter())
+        .try_for_each(|(out, lat)| lat.forward_into(x, jitter.kzz, jitter.max, jitter.latent, out))?;
     let mu = Mat::<f64>::from_fn(bsz, qn, |b, q| fwd[q].mean[b]);
     let a = params.mix();
     let noise = params.noise();
@@ -137,14 +158,16 @@ pub fn elbo(
     // Latent backward passes, in parallel; each returns its block of the gradient.
     let kl_bar = 1.0 / num_data;
     let (os, ls, zo, mo, co) = l.latent_fields();
-    let blocks: Vec<Vec<f64>> = (0..qn)
-        .into_par_iter()
-        .map(|q| {
+    let len = l.latent_len();
+    grad[..qn * len]
+        .par_chunks_mut(len)
+        .zip(fwd.par_iter_mut())
+        .enumerate()
+        .for_each(|(q, (out, fw))| {
             let mb: Vec<f64> = (0..bsz).map(|b| mu_bar[(b, q)]).collect();
             let vb = vec![0.5 * inv_b * cq[q]; bsz];
-            let g = latents[q].backward(x, &fwd[q], &mb, &vb, kl_bar);
-            let raw = &params.flat[l.latent(q)..l.latent(q) + l.latent_len()];
-            let mut out = vec![0.0; l.latent_len()];
+            let g = latents[q].backward(x, fw, &mb, &vb, kl_bar);
+            let raw = &params.flat[l.latent(q)..l.latent(q) + len];
             out[os] = g.scale * KERNEL_POSITIVE.grad(raw[os]);
             for k in 0..l.d {
                 out[ls + k] = g.lengthscale[k] * KERNEL_POSITIVE.grad(raw[ls + k]);
@@ -154,16 +177,11 @@ pub fn elbo(
             }
             out[mo..mo + l.m].copy_from_slice(&g.m);
             for j in 0..l.m {
-                for i in j..l.m {
+                for i in 0..l.m {
                     out[co + i + j * l.m] = g.c[(i, j)];
                 }
             }
-            out
-        })
-        .collect();
-    for (q, block) in blocks.into_iter().enumerate() {
-        grad[l.latent(q)..l.latent(q) + l.latent_len()].copy_from_slice(&block);
-    }
+        });
     for q in 0..qn {
         for k in 0..t {
             grad[l.mix() + q * t + k] = a_bar[(q, k)];

@@ -9,7 +9,10 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{elbo, GpConfig, GpOptimizer, GpParams, GpPredictor, Jitter, Layout, Mixer, VariationalUpdate};
+use super::{
+    elbo, elbo_in, ElboWorkspace, GpConfig, GpOptimizer, GpParams, GpPredictor, Jitter, Layout, Mixer,
+    VariationalUpdate,
+};
 use crate::kernel::Matern52;
 use crate::likelihood::Noise;
 use crate::linalg::{cholesky_jittered, gemm, solve_lower, solve_lower_transpose};
@@ -146,6 +149,7 @@ impl ResidualGp {
             fit_lbfgs(cfg, params, x, y, jitter, &mask, &mut report)?;
         }
         let lr0 = cfg.lr;
+        let mut ws = ElboWorkspace::default();
         for epoch in 0..epochs {
             adam.lr = lr_at(lr0, cfg.lr_final_fraction, epoch, epochs);
             if cfg.variational_update == VariationalUpdate::ClosedForm {
@@ -159,7 +163,15 @@ impl ResidualGp {
             for chunk in order.chunks(bs) {
                 let xb = Mat::<f64>::from_fn(chunk.len(), d, |i, k| x[(chunk[i], k)]);
                 let yb = Mat::<f64>::from_fn(chunk.len(), t, |i, k| y[(chunk[i], k)]);
-                let v = elbo(params, xb.as_ref(), yb.as_ref(), num_data, jitter, Some(&mut grad))?;
+                let v = elbo_in(
+                    &mut ws,
+                    params,
+                    xb.as_ref(),
+                    yb.as_ref(),
+                    num_data,
+                    jitter,
+                    Some(&mut grad),
+                )?;
                 report.jitter = report.jitter.max(v.jitter);
                 sum += v.expected_log_lik * chunk.len() as f64;
                 kl = v.kl;
@@ -228,6 +240,7 @@ fn fit_lbfgs(
     let free: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
     let mut full_grad = vec![0.0; params.flat.len()];
     let mut cg_total = 0usize;
+    let mut ws = ElboWorkspace::default();
     let mut eval = |params: &mut GpParams, theta: &[f64]| -> Result<(f64, Vec<f64>, f64), ModelError> {
         for (&k, &v) in free.iter().zip(theta) {
             params.flat[k] = v;
@@ -235,7 +248,7 @@ fn fit_lbfgs(
         if profile {
             cg_total += variational_optimum(params, x, y, num_data, jitter, cfg.cg_tol)?;
         }
-        let value = elbo(params, x, y, num_data, jitter, Some(&mut full_grad))?;
+        let value = elbo_in(&mut ws, params, x, y, num_data, jitter, Some(&mut full_grad))?;
         let g: Vec<f64> = free.iter().map(|&k| full_grad[k]).collect();
         if !value.elbo.is_finite() || g.iter().any(|v| !v.is_finite()) {
             return Err(ModelError::NonFinite { what: "ELBO" });

@@ -19,7 +19,7 @@ mod elbo;
 mod fit;
 mod predict;
 
-pub use elbo::{elbo, ElboValue, Jitter};
+pub use elbo::{elbo, elbo_in, ElboValue, ElboWorkspace, Jitter};
 pub use fit::{GpFitReport, ResidualGp};
 pub use predict::GpPredictor;
 
