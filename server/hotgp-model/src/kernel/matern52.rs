@@ -63,6 +63,12 @@ impl Matern52 {
     /// shape (training steps repeat the same shapes; fresh zeroed matrices were ~10% of
     /// an ELBO step in `memset` and page faults).
     pub fn sq_dist_into(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>, same: bool, out: &mut Mat<f64>) {
+        self.sq_dist_impl(a, b, same, same, out);
+    }
+
+    /// With `same` but not `mirror`, only the lower triangle (and the zero diagonal) is
+    /// set; the upper is left as the GEMM wrote it.
+    fn sq_dist_impl(&self, a: MatRef<'_, f64>, b: MatRef<'_, f64>, same: bool, mirror: bool, out: &mut Mat<f64>) {
         let d = self.dim();
         assert_eq!(a.ncols(), d, "kernel input dimension");
         assert_eq!(b.ncols(), d, "kernel input dimension");
@@ -89,8 +95,10 @@ impl Matern52 {
             // Exact symmetry (the GEMM is not bit-symmetric) and exact zeros on the diagonal.
             for j in 0..b.nrows() {
                 r2[(j, j)] = 0.0;
-                for i in j + 1..a.nrows() {
-                    r2[(j, i)] = r2[(i, j)];
+                if mirror {
+                    for i in j + 1..a.nrows() {
+                        r2[(j, i)] = r2[(i, j)];
+                    }
                 }
             }
         }
@@ -341,12 +349,20 @@ mod tests {
                 assert!((kab[(i, j)] - direct(&k, &x, &y)).abs() < 1e-13);
             }
         }
-        let kaa = k.matrix(a.as_ref(), a.as_ref(), true).k;
+        // `same`: only the lower triangle is evaluated, then mirrored (k and ψ).
+        let ev = k.matrix(a.as_ref(), a.as_ref(), true);
+        let psi_full = k.matrix(a.as_ref(), a.as_ref().to_owned().as_ref(), false).psi;
+        let kaa = ev.k;
         let diag = k.diag(a.as_ref());
         for i in 0..a.nrows() {
             assert_eq!(kaa[(i, i)], diag[i]);
             for j in 0..a.nrows() {
                 assert_eq!(kaa[(i, j)], kaa[(j, i)]);
+                assert_eq!(ev.psi[(i, j)], ev.psi[(j, i)]);
+                let x: Vec<f64> = (0..4).map(|c| a[(i, c)]).collect();
+                let y: Vec<f64> = (0..4).map(|c| a[(j, c)]).collect();
+                assert!((kaa[(i, j)] - direct(&k, &x, &y)).abs() < 1e-13);
+                assert!((ev.psi[(i, j)] - psi_full[(i, j)]).abs() < 1e-12);
             }
         }
         assert!(crate::linalg::cholesky_jittered(kaa.as_ref(), 0.0, 0.0).is_ok());

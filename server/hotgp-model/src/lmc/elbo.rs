@@ -85,12 +85,19 @@ pub fn elbo_in(
     assert_eq!(y.nrows(), bsz, "targets rows");
     assert_eq!(y.ncols(), t, "targets columns");
     assert_eq!(x.ncols(), l.d, "input columns");
-    let latents: Vec<_> = (0..qn).map(|q| params.latent(q)).collect();
     ws.fwd.resize_with(qn, LatentForward::default);
     let fwd = &mut ws.fwd;
-    fwd.par_iter_mut()
-        .zip(latents.par_iter())
-        .try_for_each(|(out, lat)| lat.forward_into(x, jitter.kzz, jitter.max, jitter.latent, out))?;
+    // Each latent's parameters are unpacked on the thread that runs its forward pass
+    // (serially, the unpacking was ~3% of a step).
+    let latents: Vec<_> = fwd
+        .par_iter_mut()
+        .enumerate()
+        .map(|(q, out)| {
+            let lat = params.latent(q);
+            lat.forward_into(x, jitter.kzz, jitter.max, jitter.latent, out)
+                .map(|()| lat)
+        })
+        .collect::<Result<_, _>>()?;
     let mu = Mat::<f64>::from_fn(bsz, qn, |b, q| fwd[q].mean[b]);
     let a = params.mix();
     let noise = params.noise();
