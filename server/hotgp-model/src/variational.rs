@@ -196,16 +196,26 @@ impl Latent {
         fw.fresh = false;
         let mm = self.num_inducing();
         let b = x.nrows();
-        // W μ̄ (for m̄ = W μ̄ + KL part), T = W diag(v̄) into scratch, and
-        // W̄ = m μ̄ᵀ + 2 Y diag(v̄) in place of Y: one pass over the columns.
+        // W μ̄ (for m̄ = W μ̄ + KL part) and W̄ = m μ̄ᵀ + 2 Y diag(v̄) in place of Y, in one
+        // pass over the columns; T = W diag(v̄) into scratch unless v̄ is constant (as in
+        // the ELBO, whose noise is the same at every point), when Ū = v̄ W Wᵀ.
+        let uniform = var_bar.iter().all(|&v| v == var_bar[0]);
         let mut w_mu = vec![0.0; mm];
-        ensure_shape(&mut fw.scratch, mm, b);
+        if !uniform {
+            ensure_shape(&mut fw.scratch, mm, b);
+        }
         for j in 0..b {
             let (vb, mb) = (var_bar[j], mean_bar[j]);
             let wc = fw.w.col_as_slice(j);
-            for ((o, t), &wi) in w_mu.iter_mut().zip(fw.scratch.col_as_slice_mut(j)).zip(wc) {
-                *o += wi * mb;
-                *t = wi * vb;
+            if uniform {
+                for (o, &wi) in w_mu.iter_mut().zip(wc) {
+                    *o += wi * mb;
+                }
+            } else {
+                for ((o, t), &wi) in w_mu.iter_mut().zip(fw.scratch.col_as_slice_mut(j)).zip(wc) {
+                    *o += wi * mb;
+                    *t = wi * vb;
+                }
             }
             for (yi, &mi) in fw.y.col_as_slice_mut(j).iter_mut().zip(&self.m) {
                 *yi = mi * mb + 2.0 * vb * *yi;
@@ -215,7 +225,12 @@ impl Latent {
         // Ū = W diag(v̄) Wᵀ.
         ensure_shape(&mut fw.u_bar, mm, mm);
         let u_bar = &mut fw.u_bar;
-        gemm(u_bar, false, fw.scratch.as_ref(), fw.w.transpose(), 1.0);
+        if uniform {
+            let v = var_bar.first().copied().unwrap_or(0.0);
+            gemm(u_bar, false, fw.w.as_ref(), fw.w.transpose(), v);
+        } else {
+            gemm(u_bar, false, fw.scratch.as_ref(), fw.w.transpose(), 1.0);
+        }
         // C̄ = 2 Ū C, lower part, plus the KL gradient C − diag(1/C_ii).
         let mut c_bar = Mat::<f64>::zeros(mm, mm);
         gemm(&mut c_bar, false, u_bar.as_ref(), self.c.as_ref(), 2.0);
@@ -288,4 +303,98 @@ pub fn kl_whitened(m: &[f64], c: MatRef<'_, f64>) -> f64 {
     }
     let mtm: f64 = m.iter().map(|v| v * v).sum();
     0.5 * (tr + mtm - mm as f64 - 2.0 * logdet)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// `f = Σ a_b μ_b + Σ c_b σ²_b + κ KL` against central differences, for every
+    /// constrained parameter, with per-point `c` (the general path) and constant `c` (the
+    /// path the ELBO takes).
+    #[test]
+    fn latent_backward_matches_central_differences() {
+        for uniform in [false, true] {
+            let mut rng = ChaCha8Rng::seed_from_u64(if uniform { 11 } else { 12 });
+            let (m, d, b) = (6, 3, 9);
+            let lat = Latent {
+                kernel: Matern52 {
+                    scale: 0.8 + rng.random::<f64>(),
+                    lengthscale: (0..d).map(|_| 0.7 + rng.random::<f64>()).collect(),
+                },
+                z: Mat::from_fn(m, d, |_, _| rng.random::<f64>() * 2.0 - 1.0),
+                m: (0..m).map(|_| rng.random::<f64>() - 0.5).collect(),
+                c: Mat::from_fn(m, m, |i, j| match i.cmp(&j) {
+                    std::cmp::Ordering::Equal => 0.5 + rng.random::<f64>(),
+                    std::cmp::Ordering::Greater => 0.3 * (rng.random::<f64>() - 0.5),
+                    std::cmp::Ordering::Less => 0.0,
+                }),
+            };
+            let x = Mat::<f64>::from_fn(b, d, |_, _| rng.random::<f64>() * 2.0 - 1.0);
+            let a: Vec<f64> = (0..b).map(|_| rng.random::<f64>() - 0.5).collect();
+            let c0 = rng.random::<f64>() - 0.5;
+            let c: Vec<f64> = (0..b)
+                .map(|_| if uniform { c0 } else { rng.random::<f64>() - 0.5 })
+                .collect();
+            let kappa = 0.3;
+            let f = |lat: &Latent| -> f64 {
+                let fw = lat.forward(x.as_ref(), 1e-10, 1e-10, 0.0).unwrap();
+                let lin: f64 = (0..b).map(|i| a[i] * fw.mean[i] + c[i] * fw.var[i]).sum();
+                lin + kappa * fw.kl
+            };
+            let mut fw = lat.forward(x.as_ref(), 1e-10, 1e-10, 0.0).unwrap();
+            let g = lat.backward(x.as_ref(), &mut fw, &a, &c, kappa);
+            let h = 1e-6;
+            let check = |what: &str, fd: f64, an: f64| {
+                assert!(
+                    (fd - an).abs() < 1e-6 * (1.0 + an.abs()),
+                    "{what} (uniform {uniform}): fd {fd} analytic {an}"
+                );
+            };
+            let fd = |perturb: &dyn Fn(&mut Latent, f64)| {
+                let (mut p, mut q) = (lat.clone(), lat.clone());
+                perturb(&mut p, h);
+                perturb(&mut q, -h);
+                (f(&p) - f(&q)) / (2.0 * h)
+            };
+            check("scale", fd(&|l, e| l.kernel.scale += e), g.scale);
+            for k in 0..d {
+                check(
+                    "lengthscale",
+                    fd(&|l, e| l.kernel.lengthscale[k] += e),
+                    g.lengthscale[k],
+                );
+                for i in 0..m {
+                    check("z", fd(&|l, e| l.z[(i, k)] += e), g.z[(i, k)]);
+                }
+            }
+            for i in 0..m {
+                check("m", fd(&|l, e| l.m[i] += e), g.m[i]);
+                for j in 0..=i {
+                    check("c", fd(&|l, e| l.c[(i, j)] += e), g.c[(i, j)]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "fresh forward pass")]
+    fn a_second_backward_without_a_forward_panics() {
+        let lat = Latent {
+            kernel: Matern52 {
+                scale: 1.0,
+                lengthscale: vec![1.0; 2],
+            },
+            z: Mat::from_fn(3, 2, |i, j| (i + j) as f64),
+            m: vec![0.1; 3],
+            c: Mat::identity(3, 3),
+        };
+        let x = Mat::<f64>::from_fn(4, 2, |i, j| (i * j) as f64 * 0.3);
+        let mut fw = lat.forward(x.as_ref(), 1e-8, 1e-8, 0.0).unwrap();
+        let (a, c) = (vec![0.1; 4], vec![0.2; 4]);
+        let _ = lat.backward(x.as_ref(), &mut fw, &a, &c, 0.0);
+        let _ = lat.backward(x.as_ref(), &mut fw, &a, &c, 0.0);
+    }
 }
