@@ -24,7 +24,12 @@ Metrics (targets y = [s' - s, r], raw units):
   sigma_r * phi(0) / 0.5; empirical shift_j = mean of (y_sj - mu_sj) over held-out points
   with y_r - mu_r > 0; both over the state-residual RMSE of dim j. Reported: the norm
   ratio model/empirical, their cosine, and the median per-dim ratio over dims whose
-  empirical shift exceeds 2 standard errors;
+  empirical shift exceeds 2 standard errors. To tell a reward-linked shift from
+  selection noise and model bias, the same norm is also computed over ``SHIFT_NULL_DRAWS``
+  random subsets of the same size that ignore the reward (``null_p95``: its 95th
+  percentile; ``null_p``: the share of draws at least as large as the empirical norm).
+  When ``null_p`` is large the empirical shift is not evidence of any coupling, and
+  the ratio to it measures noise;
 * fit wall time (seconds) and its ratio to GPyTorch's.
 
 Run from the repo root:
@@ -67,6 +72,7 @@ COVERAGE_LEVELS = (0.5, 0.9)
 COVERAGE_TOLERANCE = 0.07
 SHIFT_RATIO_BAND = (0.5, 2.0)
 MAX_TIME_RATIO = 0.2
+SHIFT_NULL_DRAWS = 2000
 # NN weight decay per task (reference configs: 1e-5 on HalfCheetah, 5e-5 elsewhere).
 NN_WEIGHT_DECAY = {"HalfCheetah-v5": 1e-5}
 DEFAULT_WEIGHT_DECAY = 5e-5
@@ -149,7 +155,22 @@ def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[s
     # Same, with the unconditional mean state residual (model bias) taken out.
     centred = emp - (e_s / rmse).mean(0)
     centred_norm = float(np.linalg.norm(centred))
+    # Null: subsets of the same size chosen without looking at the reward residual.
+    rng = np.random.default_rng(0)
+    z = e_s / rmse
+    k = int(upper.sum())
+    idx = np.argsort(rng.random((SHIFT_NULL_DRAWS, len(z))), axis=1)[:, :k]
+    null_means = z[idx].mean(1)
+    null_norms = np.linalg.norm(null_means, axis=1)
+    null_centred = np.linalg.norm(null_means - z.mean(0), axis=1)
     return {
+        "null_p95": float(np.quantile(null_norms, 0.95)),
+        "null_p": float((null_norms >= emp_norm).mean()),
+        "empirical_norm": emp_norm,
+        "model_norm": model_norm,
+        "centred_norm": centred_norm,
+        "null_centred_p95": float(np.quantile(null_centred, 0.95)),
+        "null_centred_p": float((null_centred >= centred_norm).mean()),
         "norm_ratio": model_norm / emp_norm if emp_norm > 0 else float("nan"),
         "cosine": cosine,
         "median_ratio_significant": float(np.median(ratios)) if len(ratios) else float("nan"),
@@ -311,9 +332,10 @@ def markdown(results: dict[str, Any]) -> str:
     lines = [
         (
             "| task | model | NLL/pt | RMSE | cov50 | cov90 | joint cov50/90 | shift ‖m‖/‖e‖ | cos "
-            "| median ratio (sig dims) | max\\|corr\\| pred / emp | fit s | fit ratio vs GPyTorch |"
+            "| median ratio (sig dims) | max\\|corr\\| pred / emp | ‖e‖ (null p95, p) "
+            "| centred (null p95, p) | fit s | fit ratio vs GPyTorch |"
         ),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, res in results["tasks"].items():
         gp_time = res["models"]["gpytorch"]["fit_seconds"]
@@ -332,6 +354,8 @@ def markdown(results: dict[str, Any]) -> str:
                 f"{sh['cosine']:.2f}",
                 f"{sh['median_ratio_significant']:.2f} ({sh['n_significant']})",
                 f"{rc['max_abs_predicted']:.2f} / {rc['max_abs_empirical']:.2f}",
+                f"{sh['empirical_norm']:.3f} ({sh['null_p95']:.3f}, {sh['null_p']:.2f})",
+                f"{sh['centred_norm']:.3f} ({sh['null_centred_p95']:.3f}, {sh['null_centred_p']:.2f})",
                 f"{m['fit_seconds']:.1f}",
                 "" if math.isnan(ratio) else f"{ratio:.3f}",
             ]
@@ -341,7 +365,10 @@ def markdown(results: dict[str, Any]) -> str:
         "nn-head: the GPyTorch model's NN mean with its own variance head (fit s = NN only); "
         "rust-nn-head: the same for the Rust model's NN (fit s = whole Rust fit). "
         "Their shift is 0 by construction (diagonal). Fit s of rust/gpytorch = NN + GP. "
-        "cov50/cov90 leave out outputs constant on the held-out set (see the module doc)."
+        "cov50/cov90 leave out outputs constant on the held-out set (see the module doc). "
+        "‖e‖: the empirical shift's norm; null p95 and p: the same norm over random subsets "
+        "of the same size that ignore the reward (p = share of subsets at least as large); "
+        "centred: with the mean residual (bias) subtracted first."
     )
     for task, res in results["tasks"].items():
         const = next(iter(res["models"].values()), {}).get("constant_outputs", [])

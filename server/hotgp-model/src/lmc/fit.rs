@@ -654,67 +654,101 @@ fn closed_form_sweep(
 ) -> Result<(), ModelError> {
     use rayon::prelude::*;
     let l = params.layout;
-    let (n, t) = (x.nrows(), l.t);
-    let latents: Vec<Latent> = (0..l.q).map(|q| params.latent(q)).collect();
-    let ws: Vec<Mat<f64>> = latents
-        .par_iter()
-        .map(|lat| lat.whiten(x, jitter.kzz, jitter.max).map(|w| w.0))
-        .collect::<Result<_, _>>()?;
-    // W Wᵀ per latent does not depend on the sweep order: compute them in parallel.
-    let wwt: Vec<Mat<f64>> = ws
-        .par_iter()
-        .map(|w| {
-            let mut g = Mat::<f64>::zeros(l.m, l.m);
-            gemm(&mut g, false, w.as_ref(), w.transpose(), 1.0);
-            g
-        })
-        .collect();
+    let (n, t, mm) = (x.nrows(), l.t, l.m);
     let a = params.mix();
     let sn = params.noise().covariance();
     let chol = cholesky_jittered(sn.as_ref(), 0.0, 0.0)?;
     let mut lam = Mat::<f64>::identity(t, t);
     solve_lower(chol.l.as_ref(), &mut lam);
     solve_lower_transpose(chol.l.as_ref(), &mut lam);
-    let mut mu = Mat::<f64>::from_fn(n, l.q, |b, q| {
-        let wc = ws[q].col_as_slice(b);
-        wc.iter().zip(&latents[q].m).map(|(u, v)| u * v).sum()
-    });
     let scale = num_data / n as f64;
-    for q in 0..l.q {
-        // R = Y − M_g A + μ_q a_qᵀ ; β = R Λ a_q
-        let mut r = y.to_owned();
-        gemm(&mut r, true, mu.as_ref(), a.as_ref(), -1.0);
-        let la: Vec<f64> = (0..t).map(|i| (0..t).map(|j| lam[(i, j)] * a[(q, j)]).sum()).collect();
-        let cq: f64 = (0..t).map(|i| a[(q, i)] * la[i]).sum();
-        let beta: Vec<f64> = (0..n)
-            .map(|b| (0..t).map(|k| (r[(b, k)] + mu[(b, q)] * a[(q, k)]) * la[k]).sum())
-            .collect();
-        let mut p = Mat::<f64>::from_fn(l.m, l.m, |i, j| scale * cq * wwt[q][(i, j)]);
-        for i in 0..l.m {
-            p[(i, i)] += 1.0;
+    // Everything but m_q is independent of the sweep order (S_q depends on A, Λ and W_q
+    // only), so it is computed for all latents in parallel; the Gauss–Seidel loop below
+    // is left with O(M n) work per latent. (Serially it was a third of the sweep.)
+    struct Prep {
+        w: Mat<f64>,
+        la: Vec<f64>,
+        cq: f64,
+        p_chol: Mat<f64>,
+        c: Mat<f64>,
+        mu: Vec<f64>,
+    }
+    let preps: Vec<Prep> = (0..l.q)
+        .into_par_iter()
+        .map(|q| {
+            let lat = params.latent(q);
+            let w = lat.whiten(x, jitter.kzz, jitter.max)?.0;
+            let la: Vec<f64> = (0..t).map(|i| (0..t).map(|j| lam[(i, j)] * a[(q, j)]).sum()).collect();
+            let cq: f64 = (0..t).map(|i| a[(q, i)] * la[i]).sum();
+            // P = I + κ W Wᵀ, S = P⁻¹ = C Cᵀ.
+            let mut p = Mat::<f64>::zeros(mm, mm);
+            gemm(&mut p, false, w.as_ref(), w.transpose(), scale * cq);
+            for i in 0..mm {
+                p[(i, i)] += 1.0;
+            }
+            let p_chol = cholesky_jittered(p.as_ref(), 0.0, 0.0)?.l;
+            let mut s = Mat::<f64>::identity(mm, mm);
+            solve_lower(p_chol.as_ref(), &mut s);
+            solve_lower_transpose(p_chol.as_ref(), &mut s);
+            let c = cholesky_jittered(s.as_ref(), 0.0, 1e-10)?.l;
+            let mu: Vec<f64> = (0..n).map(|b| dot(w.col_as_slice(b), &lat.m)).collect();
+            Ok(Prep {
+                w,
+                la,
+                cq,
+                p_chol,
+                c,
+                mu,
+            })
+        })
+        .collect::<Result<_, ModelError>>()?;
+    // R = Y − M_g A, kept current as each latent's mean changes.
+    let mut r = y.to_owned();
+    let mg = Mat::<f64>::from_fn(n, l.q, |b, q| preps[q].mu[b]);
+    gemm(&mut r, true, mg.as_ref(), a.as_ref(), -1.0);
+    let (_, _, _, mo, co) = l.latent_fields();
+    let mut beta = vec![0.0; n];
+    let mut rhs = Mat::<f64>::zeros(mm, 1);
+    for (q, prep) in preps.iter().enumerate() {
+        // β_b = a_qᵀ Λ (R_b + μ_q(x_b) a_q) = (R Λ a_q)_b + μ_q(x_b) c_q
+        for (bv, &m) in beta.iter_mut().zip(&prep.mu) {
+            *bv = m * prep.cq;
         }
-        let pc = cholesky_jittered(p.as_ref(), 0.0, 0.0)?;
-        let mut rhs = Mat::<f64>::zeros(l.m, 1);
-        for b in 0..n {
-            let wc = ws[q].col_as_slice(b);
-            for i in 0..l.m {
-                rhs[(i, 0)] += scale * wc[i] * beta[b];
+        for k in 0..t {
+            let lk = prep.la[k];
+            for (bv, &rv) in beta.iter_mut().zip(r.col_as_slice(k)) {
+                *bv += lk * rv;
             }
         }
-        solve_lower(pc.l.as_ref(), &mut rhs);
-        solve_lower_transpose(pc.l.as_ref(), &mut rhs);
-        let mut s = Mat::<f64>::identity(l.m, l.m);
-        solve_lower(pc.l.as_ref(), &mut s);
-        solve_lower_transpose(pc.l.as_ref(), &mut s);
-        let sc = cholesky_jittered(s.as_ref(), 0.0, 1e-10)?;
-        let mut lat = latents[q].clone();
-        lat.m = (0..l.m).map(|i| rhs[(i, 0)]).collect();
-        lat.c = sc.l;
-        for b in 0..n {
-            let wc = ws[q].col_as_slice(b);
-            mu[(b, q)] = wc.iter().zip(&lat.m).map(|(u, v)| u * v).sum();
+        // m_q = S (N/n) W β
+        gemm(
+            &mut rhs,
+            false,
+            prep.w.as_ref(),
+            MatRef::from_column_major_slice(&beta, n, 1),
+            scale,
+        );
+        solve_lower(prep.p_chol.as_ref(), &mut rhs);
+        solve_lower_transpose(prep.p_chol.as_ref(), &mut rhs);
+        let m_new: Vec<f64> = (0..mm).map(|i| rhs[(i, 0)]).collect();
+        // R += (μ_old − μ_new) a_qᵀ
+        let delta: Vec<f64> = (0..n)
+            .map(|b| prep.mu[b] - dot(prep.w.col_as_slice(b), &m_new))
+            .collect();
+        for k in 0..t {
+            let aqk = a[(q, k)];
+            for (rv, &dv) in r.col_as_slice_mut(k).iter_mut().zip(&delta) {
+                *rv += dv * aqk;
+            }
         }
-        params.set_latent(q, &lat);
+        // Only q(v_q) changes: write m and C (lower; upper stays 0) into the flat block.
+        let base = l.latent(q);
+        params.flat[base + mo..base + mo + mm].copy_from_slice(&m_new);
+        for j in 0..mm {
+            for i in 0..mm {
+                params.flat[base + co + i + j * mm] = if i >= j { prep.c[(i, j)] } else { 0.0 };
+            }
+        }
     }
     Ok(())
 }

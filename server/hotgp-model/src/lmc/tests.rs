@@ -217,6 +217,46 @@ fn closed_form_update_is_a_stationary_point_for_one_latent() {
     assert!(gmax < 1e-8, "variational gradient {gmax:e}");
 }
 
+/// With several latents the sweep is Gauss–Seidel: the last latent's update sees every
+/// earlier latent's new mean (through the running residual), so after the sweep the
+/// ELBO is stationary in the last latent's q(v), and it never went down.
+#[test]
+fn closed_form_sweep_over_several_latents_ends_stationary_in_the_last() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let l = Layout {
+        d: 2,
+        t: 3,
+        q: 3,
+        m: 5,
+        r: 1,
+    };
+    let mut p = random_params(l, &mut rng);
+    let (x, y) = data(40, l.d, l.t, &mut rng);
+    let jit = Jitter {
+        kzz: 1e-6,
+        max: 1e-6,
+        latent: 0.0,
+        output: 0.0,
+    };
+    let before = elbo(&p, x.as_ref(), y.as_ref(), 40.0, jit, None).unwrap().elbo;
+    closed_form_sweep_for_tests(&mut p, x.as_ref(), y.as_ref(), 40.0, jit);
+    let mut g = vec![0.0; l.len()];
+    let after = elbo(&p, x.as_ref(), y.as_ref(), 40.0, jit, Some(&mut g)).unwrap().elbo;
+    assert!(after > before, "{after} <= {before}");
+    let (_, _, _, mo, _) = l.latent_fields();
+    let last = l.latent(l.q - 1);
+    let gmax = g[last + mo..last + l.latent_len()]
+        .iter()
+        .fold(0.0f64, |a, v| a.max(v.abs()));
+    assert!(gmax < 1e-8, "last latent's variational gradient {gmax:e}");
+    // The first latent was updated against the others' old means: not stationary now.
+    let first = g[mo..l.latent_len()].iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    assert!(
+        first > 1e-6,
+        "first latent's gradient {first:e}: the sweep did not couple them"
+    );
+}
+
 /// Batched prediction equals the same formulas evaluated point by point from the ELBO's
 /// forward pass (mean and marginal variances), and the covariance is symmetric PD.
 #[test]
