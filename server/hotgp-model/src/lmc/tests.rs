@@ -187,33 +187,49 @@ fn sparse_gp_with_inducing_at_data_equals_exact_gp_and_bounds_it_otherwise() {
     }
 }
 
-/// The closed-form sweep maximizes the ELBO over q(v): the gradient w.r.t. the
-/// variational parameters vanishes after a sweep on a single latent.
-#[test]
-fn closed_form_update_is_a_stationary_point_for_one_latent() {
-    let mut rng = ChaCha8Rng::seed_from_u64(8);
+/// One closed-form sweep on random parameters with `q` latents over `n` points: the
+/// layout, the ELBO before and after, and the ELBO gradient after.
+fn sweep_case(q: usize, n: usize, seed: u64) -> (Layout, f64, f64, Vec<f64>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let l = Layout {
         d: 2,
         t: 3,
-        q: 1,
+        q,
         m: 5,
         r: 1,
     };
     let mut p = random_params(l, &mut rng);
-    let (x, y) = data(30, l.d, l.t, &mut rng);
+    let (x, y) = data(n, l.d, l.t, &mut rng);
     let jit = Jitter {
         kzz: 1e-6,
         max: 1e-6,
         latent: 0.0,
         output: 0.0,
     };
-    let before = elbo(&p, x.as_ref(), y.as_ref(), 30.0, jit, None).unwrap().elbo;
-    closed_form_sweep_for_tests(&mut p, x.as_ref(), y.as_ref(), 30.0, jit);
+    let nd = n as f64;
+    let before = elbo(&p, x.as_ref(), y.as_ref(), nd, jit, None).unwrap().elbo;
+    closed_form_sweep_for_tests(&mut p, x.as_ref(), y.as_ref(), nd, jit);
     let mut g = vec![0.0; l.len()];
-    let after = elbo(&p, x.as_ref(), y.as_ref(), 30.0, jit, Some(&mut g)).unwrap().elbo;
-    assert!(after > before);
+    let after = elbo(&p, x.as_ref(), y.as_ref(), nd, jit, Some(&mut g)).unwrap().elbo;
+    (l, before, after, g)
+}
+
+/// Largest |gradient| over latent `q`'s variational parameters (m and C).
+fn variational_grad_max(l: Layout, g: &[f64], q: usize) -> f64 {
     let (_, _, _, mo, _) = l.latent_fields();
-    let gmax = g[mo..l.latent_len()].iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    let base = l.latent(q);
+    g[base + mo..base + l.latent_len()]
+        .iter()
+        .fold(0.0f64, |a, v| a.max(v.abs()))
+}
+
+/// The closed-form sweep maximizes the ELBO over q(v): the gradient w.r.t. the
+/// variational parameters vanishes after a sweep on a single latent.
+#[test]
+fn closed_form_update_is_a_stationary_point_for_one_latent() {
+    let (l, before, after, g) = sweep_case(1, 30, 8);
+    assert!(after > before);
+    let gmax = variational_grad_max(l, &g, 0);
     assert!(gmax < 1e-8, "variational gradient {gmax:e}");
 }
 
@@ -222,35 +238,12 @@ fn closed_form_update_is_a_stationary_point_for_one_latent() {
 /// ELBO is stationary in the last latent's q(v), and it never went down.
 #[test]
 fn closed_form_sweep_over_several_latents_ends_stationary_in_the_last() {
-    let mut rng = ChaCha8Rng::seed_from_u64(21);
-    let l = Layout {
-        d: 2,
-        t: 3,
-        q: 3,
-        m: 5,
-        r: 1,
-    };
-    let mut p = random_params(l, &mut rng);
-    let (x, y) = data(40, l.d, l.t, &mut rng);
-    let jit = Jitter {
-        kzz: 1e-6,
-        max: 1e-6,
-        latent: 0.0,
-        output: 0.0,
-    };
-    let before = elbo(&p, x.as_ref(), y.as_ref(), 40.0, jit, None).unwrap().elbo;
-    closed_form_sweep_for_tests(&mut p, x.as_ref(), y.as_ref(), 40.0, jit);
-    let mut g = vec![0.0; l.len()];
-    let after = elbo(&p, x.as_ref(), y.as_ref(), 40.0, jit, Some(&mut g)).unwrap().elbo;
+    let (l, before, after, g) = sweep_case(3, 40, 21);
     assert!(after > before, "{after} <= {before}");
-    let (_, _, _, mo, _) = l.latent_fields();
-    let last = l.latent(l.q - 1);
-    let gmax = g[last + mo..last + l.latent_len()]
-        .iter()
-        .fold(0.0f64, |a, v| a.max(v.abs()));
+    let gmax = variational_grad_max(l, &g, l.q - 1);
     assert!(gmax < 1e-8, "last latent's variational gradient {gmax:e}");
     // The first latent was updated against the others' old means: not stationary now.
-    let first = g[mo..l.latent_len()].iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    let first = variational_grad_max(l, &g, 0);
     assert!(
         first > 1e-6,
         "first latent's gradient {first:e}: the sweep did not couple them"
