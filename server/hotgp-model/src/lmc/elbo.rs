@@ -162,7 +162,7 @@ pub fn elbo_in(
     // Symmetrize against round-off so the chain rule sees a symmetric Σ̄n.
     let sn_bar = Mat::<f64>::from_fn(t, t, |i, j| 0.5 * (sn_bar[(i, j)] + sn_bar[(j, i)]));
     let ng = noise.backward(&sn_bar);
-    // Latent backward passes, in parallel; each returns its block of the gradient.
+    // Latent backward passes, in parallel; each writes its own block of the gradient.
     let kl_bar = 1.0 / num_data;
     let (os, ls, zo, mo, co) = l.latent_fields();
     let len = l.latent_len();
