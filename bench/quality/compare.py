@@ -10,16 +10,19 @@ same training set and scored on the same held-out set:
   GPyTorch model's NN).
 
 Metrics (targets y = [s' - s, r], raw units):
-* ``nll``: mean over points of -log N(y | mu, Sigma) with the full T x T Sigma;
-* ``cov50``/``cov90``: share of (point, output) pairs with |y - mu| <= z sqrt(Sigma_tt),
-  over the outputs whose held-out targets are not constant. Outputs that never change
-  (Reacher-v5's target position: its two state-change components are exactly 0) are
-  covered by any interval with a positive width, so counting them would pull 50%
-  coverage up by a fixed amount (2 of 11 outputs on Reacher) whatever the model does;
-  they are dropped from coverage and listed as ``constant_outputs`` (NLL and the shift
-  metric keep every output). ``mcov50``/``mcov90`` (reported, not a target) are the
-  joint analogue: share of points whose squared Mahalanobis distance under the full
-  Sigma (non-constant outputs) is within the chi-square quantile;
+Every metric is taken over the outputs whose held-out targets are not constant (listed
+as ``constant_outputs`` when there are any). An output that never changes (Reacher-v5's
+target position: its two state-change components are exactly 0) says nothing about the
+dynamics, yet it is covered by any interval of positive width, it adds -log sd per point
+to the NLL for whatever small sd a model happens to give it (the Rust model pins it at
+1e-9, GPyTorch's predicts ~1e-3), and in the shift metric its residual is divided by an
+RMSE of pure model noise. The Gaussian metrics use the marginal over the other outputs
+(the sub-block of mu and Sigma).
+* ``nll``: mean over points of -log N(y | mu, Sigma) with the full covariance;
+* ``cov50``/``cov90``: share of (point, output) pairs with |y - mu| <= z sqrt(Sigma_tt).
+  ``mcov50``/``mcov90`` (reported, not a target) are the joint analogue: share of points
+  whose squared Mahalanobis distance under the full Sigma is within the chi-square
+  quantile;
 * optimistic state shift at q_lo = 0.5: model shift_j = mean_n Sigma_{s_j r} / Sigma_rr *
   sigma_r * phi(0) / 0.5; empirical shift_j = mean of (y_sj - mu_sj) over held-out points
   with y_r - mu_r > 0; both over the state-residual RMSE of dim j. Reported: the norm
@@ -115,20 +118,17 @@ def varying_outputs(y: np.ndarray) -> np.ndarray:
 
 
 def coverage(y: np.ndarray, mean: np.ndarray, cov: np.ndarray, level: float) -> float:
-    """Marginal interval coverage over (point, output) pairs of the varying outputs."""
-    keep = varying_outputs(y)
+    """Marginal interval coverage over (point, output) pairs."""
     z = float(norm.ppf(0.5 + level / 2.0))
-    sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))[:, keep]
-    return float((np.abs(y - mean)[:, keep] <= z * sd).mean())
+    sd = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+    return float((np.abs(y - mean) <= z * sd).mean())
 
 
 def joint_coverage(y: np.ndarray, mean: np.ndarray, cov: np.ndarray, level: float) -> float:
-    """Share of points inside the full-covariance ellipsoid of the varying outputs."""
-    keep = varying_outputs(y)
-    sub = cov[:, keep][:, :, keep]
-    chol = np.linalg.cholesky(sub)
-    sol = np.linalg.solve(chol, (y - mean)[:, keep][..., None])[..., 0]
-    return float(((sol**2).sum(1) <= chi2.ppf(level, len(keep))).mean())
+    """Share of points inside the full-covariance ellipsoid."""
+    chol = np.linalg.cholesky(cov)
+    sol = np.linalg.solve(chol, (y - mean)[..., None])[..., 0]
+    return float(((sol**2).sum(1) <= chi2.ppf(level, y.shape[1])).mean())
 
 
 def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
@@ -206,17 +206,22 @@ def reward_state_correlations(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) 
 
 
 def evaluate(y: np.ndarray, pred: Prediction) -> dict[str, Any]:
+    keep = varying_outputs(y)
+    if keep[-1] != y.shape[1] - 1:
+        raise ValueError("the held-out reward is constant: the shift metric is undefined")
+    # The marginal over the varying outputs (see the module doc); the reward stays last.
+    y, mean, cov = y[:, keep], pred.mean[:, keep], pred.cov[:, keep][:, :, keep]
     metrics: dict[str, Any] = {
-        "nll": float(gaussian_nll(y, pred.mean, pred.cov).mean()),
-        "rmse": float(np.sqrt(((y - pred.mean) ** 2).mean())),
+        "nll": float(gaussian_nll(y, mean, cov).mean()),
+        "rmse": float(np.sqrt(((y - mean) ** 2).mean())),
         "fit_seconds": pred.fit_seconds,
     }
     for level in COVERAGE_LEVELS:
-        metrics[f"cov{round(100 * level)}"] = coverage(y, pred.mean, pred.cov, level)
-        metrics[f"mcov{round(100 * level)}"] = joint_coverage(y, pred.mean, pred.cov, level)
-    metrics["constant_outputs"] = sorted(set(range(y.shape[1])) - set(varying_outputs(y).tolist()))
-    metrics["shift"] = optimistic_shift(y, pred.mean, pred.cov)
-    metrics["reward_state_corr"] = reward_state_correlations(y, pred.mean, pred.cov)
+        metrics[f"cov{round(100 * level)}"] = coverage(y, mean, cov, level)
+        metrics[f"mcov{round(100 * level)}"] = joint_coverage(y, mean, cov, level)
+    metrics["constant_outputs"] = sorted(set(range(pred.mean.shape[1])) - set(keep.tolist()))
+    metrics["shift"] = optimistic_shift(y, mean, cov)
+    metrics["reward_state_corr"] = reward_state_correlations(y, mean, cov)
     metrics["extra"] = pred.extra
     return metrics
 
@@ -365,7 +370,7 @@ def markdown(results: dict[str, Any]) -> str:
         "nn-head: the GPyTorch model's NN mean with its own variance head (fit s = NN only); "
         "rust-nn-head: the same for the Rust model's NN (fit s = whole Rust fit). "
         "Their shift is 0 by construction (diagonal). Fit s of rust/gpytorch = NN + GP. "
-        "cov50/cov90 leave out outputs constant on the held-out set (see the module doc). "
+        "Every metric leaves out the outputs constant on the held-out set (see the module doc). "
         "‖e‖: the empirical shift's norm; null p95 and p: the same norm over random subsets "
         "of the same size that ignore the reward (p = share of subsets at least as large); "
         "centred: with the mean residual (bias) subtracted first."
@@ -373,7 +378,7 @@ def markdown(results: dict[str, Any]) -> str:
     for task, res in results["tasks"].items():
         const = next(iter(res["models"].values()), {}).get("constant_outputs", [])
         if const:
-            lines.append(f"- {task}: constant outputs left out of coverage: {const}")
+            lines.append(f"- {task}: constant outputs left out of every metric: {const}")
     for task, res in results["tasks"].items():
         if "pass_fail" in res:
             items = ", ".join(

@@ -211,6 +211,43 @@ pub(crate) struct Normalizers {
     pub residual: Normalizer,
     /// Outputs whose residuals are divided by the NN head's standard deviation.
     pub scaled_outputs: Vec<bool>,
+    /// Outputs whose every training target was the same value (Reacher-v5's target
+    /// position never changes within an episode): predicted as that value exactly, with
+    /// no covariance with the rest (see [`pin_constant_outputs`]).
+    pub constant_outputs: Vec<bool>,
+}
+
+/// Standard deviation given to a constant output's prediction, relative to
+/// `max(1, |value|)`: small enough to be exact for any use, positive so that every
+/// covariance stays positive definite (Cholesky, NLL, conditioning on a constant reward).
+const CONSTANT_OUTPUT_REL_STD: f64 = 1e-9;
+
+/// Columns of `y` whose entries are all equal.
+fn constant_columns(y: MatRef<'_, f64>) -> Vec<bool> {
+    (0..y.ncols())
+        .map(|j| (1..y.nrows()).all(|i| y[(i, j)] == y[(0, j)]))
+        .collect()
+}
+
+/// Overwrites each constant output `j` of `p`: mean = its training value, variance
+/// `(CONSTANT_OUTPUT_REL_STD · max(1, |value|))²`, covariance with every other output 0.
+/// Without this such an output is a z-score of nothing (its normalizer scale is 1): the
+/// NN and GP predict small junk there, so imagined rollouts drift a quantity that never
+/// moves, and the GP may couple that junk with the reward.
+fn pin_constant_outputs(p: &mut Prediction, constant: &[bool], value: &[f64]) {
+    let t = p.t;
+    for (j, _) in constant.iter().enumerate().filter(|(_, c)| **c) {
+        let sd = CONSTANT_OUTPUT_REL_STD * value[j].abs().max(1.0);
+        for i in 0..p.n {
+            p.mean[i * t + j] = value[j];
+            let c = &mut p.cov[i * t * t..(i + 1) * t * t];
+            for k in 0..t {
+                c[j * t + k] = 0.0;
+                c[k * t + j] = 0.0;
+            }
+            c[j * t + j] = sd * sd;
+        }
+    }
 }
 
 /// A HOT-GP model: fit it on transitions, then predict and roll out.
@@ -307,6 +344,7 @@ impl HotGpModel {
         let raw_y = data.targets();
         let input = Normalizer::fit(raw_x.as_ref());
         let target = Normalizer::fit(raw_y.as_ref());
+        let constant_outputs = constant_columns(raw_y.as_ref());
         let x = input.apply(raw_x.as_ref());
         let y = target.apply(raw_y.as_ref());
         let (train, val) = split_train_val(n, self.config.mlp.val_fraction, &mut rng);
@@ -319,6 +357,7 @@ impl HotGpModel {
                 target,
                 residual: Normalizer::identity(self.dims.output()),
                 scaled_outputs: vec![false; self.dims.output()],
+                constant_outputs,
             });
             self.version += 1;
             let report = FitReport {
@@ -372,6 +411,7 @@ impl HotGpModel {
             target,
             residual,
             scaled_outputs,
+            constant_outputs,
         });
         self.version += 1;
         let report = FitReport {
@@ -442,6 +482,7 @@ impl HotGpModel {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut p = ens.predict_random_elite(x.as_ref(), &mut rng)?;
             to_raw(&mut p, &norm.target, None, &Normalizer::identity(t));
+            pin_constant_outputs(&mut p, &norm.constant_outputs, &norm.target.mean);
             return Ok(p);
         }
         let predictor = self.predictor.as_ref().ok_or(ModelError::NotFitted)?;
@@ -451,6 +492,7 @@ impl HotGpModel {
             residual_unit(norm.scaled_outputs.get(j).copied().unwrap_or(false), lv[(i, j)])
         });
         to_raw(&mut p, &norm.target, Some((&nn, &unit)), &norm.residual);
+        pin_constant_outputs(&mut p, &norm.constant_outputs, &norm.target.mean);
         if p.mean.iter().chain(&p.cov).any(|v| !v.is_finite()) {
             return Err(ModelError::NonFinite { what: "prediction" });
         }
@@ -466,10 +508,22 @@ impl HotGpModel {
         let (x, norm) = self.normalized_inputs(states, actions)?;
         let (m, lv) = self.nn.predict(x.as_ref())?;
         let t = self.dims.output();
+        let pinned = |j: usize| norm.constant_outputs.get(j).copied().unwrap_or(false);
+        let const_sd = |j: usize| CONSTANT_OUTPUT_REL_STD * norm.target.mean[j].abs().max(1.0);
         let mean = Mat::from_fn(x.nrows(), t, |i, j| {
-            norm.target.mean[j] + norm.target.std[j] * m[(i, j)]
+            if pinned(j) {
+                norm.target.mean[j]
+            } else {
+                norm.target.mean[j] + norm.target.std[j] * m[(i, j)]
+            }
         });
-        let var = Mat::from_fn(x.nrows(), t, |i, j| norm.target.std[j].powi(2) * lv[(i, j)].exp());
+        let var = Mat::from_fn(x.nrows(), t, |i, j| {
+            if pinned(j) {
+                const_sd(j).powi(2)
+            } else {
+                norm.target.std[j].powi(2) * lv[(i, j)].exp()
+            }
+        });
         Ok((mean, var))
     }
 
@@ -502,6 +556,15 @@ impl HotGpModel {
             }
         };
         let (n, t, d) = (states.nrows(), self.dims.output(), self.dims.state);
+        let mut y = y;
+        if let Some(norm) = &self.norm {
+            // Draws put ~1e-9 of noise on a constant output: make it exact.
+            for (j, _) in norm.constant_outputs.iter().enumerate().filter(|(_, c)| **c) {
+                for yi in y.chunks_exact_mut(t) {
+                    yi[j] = norm.target.mean[j];
+                }
+            }
+        }
         let next_states = Mat::from_fn(n, d, |i, j| states[(i, j)] + y[i * t + j]);
         let rewards = (0..n).map(|i| y[i * t + d]).collect();
         Ok(Rollout {

@@ -1,10 +1,10 @@
 //! Model snapshots: everything needed to resume serving and warm-started fitting.
 //!
-//! # Format (version 3)
+//! # Format (version 4)
 //!
 //! ```text
 //! bytes 0..8    magic  b"HOTGPSNP"
-//! bytes 8..12   format version, u32 little-endian (currently 3)
+//! bytes 8..12   format version, u32 little-endian (currently 4)
 //! bytes 12..    postcard encoding (https://postcard.jamesmunns.com, wire format 1.0)
 //!               of `Snapshot`: dims, config, model version, normalizers, NN weights
 //!               and Adam moments, ensemble members, GP flat parameters (layout in
@@ -19,8 +19,9 @@
 //! GP optimizer settings in `GpConfig` and no evaluation counts in
 //! the GP fit report; postcard is not self-describing, so those fields changed the
 //! layout and version-1 snapshots are rejected (none were deployed). 3 added
-//! `MlpConfig::nll_beta`; a version-2 snapshot is rejected with a message saying so, and
-//! `hotgpd` then serves that model unfitted, with its transitions, until its next fit.
+//! `MlpConfig::nll_beta`, 4 the normalizers' `constant_outputs`. An older snapshot is
+//! rejected with a message saying which field it predates, and `hotgpd` then serves that
+//! model unfitted, with its transitions, until its next fit.
 
 use serde::{Deserialize, Serialize};
 
@@ -31,7 +32,7 @@ use crate::optim::Adam;
 use crate::ModelError;
 
 const MAGIC: &[u8; 8] = b"HOTGPSNP";
-const FORMAT_VERSION: u32 = 3;
+const FORMAT_VERSION: u32 = 4;
 
 #[derive(Serialize, Deserialize)]
 struct Snapshot {
@@ -76,10 +77,15 @@ impl HotGpModel {
         let mut v = [0u8; 4];
         v.copy_from_slice(&bytes[8..12]);
         let format = u32::from_le_bytes(v);
-        if format == 2 {
-            return Err(ModelError::Snapshot(
-                "snapshot format 2 predates mlp.nll_beta (format 3); refit the model to replace it".into(),
-            ));
+        let predates = match format {
+            2 => Some("mlp.nll_beta (format 3)"),
+            3 => Some("the constant-output record (format 4)"),
+            _ => None,
+        };
+        if let Some(what) = predates {
+            return Err(ModelError::Snapshot(format!(
+                "snapshot format {format} predates {what}; refit the model to replace it"
+            )));
         }
         if format != FORMAT_VERSION {
             return Err(ModelError::Snapshot(format!("unsupported snapshot format {format}")));

@@ -116,13 +116,89 @@ fn fitted_model_is_calibrated_and_couples_reward_to_state_as_the_task_does() {
     corrupt[0] ^= 0xff;
     assert!(HotGpModel::from_bytes(&corrupt).is_err());
     assert!(HotGpModel::from_bytes(&bytes[..bytes.len() - 3]).is_err());
-    // A format-2 snapshot (before `mlp.nll_beta`) is refused with a message naming it,
-    // rather than decoded positionally into the wrong fields.
-    let mut old = bytes.clone();
-    old[8..12].copy_from_slice(&2u32.to_le_bytes());
-    match HotGpModel::from_bytes(&old) {
-        Err(hotgp_model::ModelError::Snapshot(msg)) => assert!(msg.contains("format 2"), "{msg}"),
-        Err(e) => panic!("wrong error for a format-2 snapshot: {e}"),
-        Ok(_) => panic!("a format-2 snapshot decoded"),
+    // Older formats (2: before `mlp.nll_beta`, 3: before the constant-output record) are
+    // refused with a message naming them, rather than decoded positionally into the wrong
+    // fields.
+    for format in [2u32, 3] {
+        let mut old = bytes.clone();
+        old[8..12].copy_from_slice(&format.to_le_bytes());
+        match HotGpModel::from_bytes(&old) {
+            Err(hotgp_model::ModelError::Snapshot(msg)) => {
+                assert!(msg.contains(&format!("format {format} predates")), "{msg}")
+            }
+            Err(e) => panic!("wrong error for a format-{format} snapshot: {e}"),
+            Ok(_) => panic!("a format-{format} snapshot decoded"),
+        }
     }
+}
+
+/// An output whose training targets never change (a goal coordinate carried in the state,
+/// a sparse reward never yet collected) is predicted as exactly that value with no
+/// covariance; imagined steps keep it fixed, and conditioning on a constant reward moves
+/// no state. Before, such an output was z-scored with scale 1 and the model predicted
+/// small noise there, which drifted the goal during rollouts and could couple the reward
+/// to the states.
+#[test]
+fn constant_outputs_are_predicted_exactly_and_stay_fixed_in_rollouts() {
+    let task = LinearRewardTask::small();
+    let goal = 0.25;
+    let pin = |mut tr: Transitions| {
+        for i in 0..tr.len() {
+            tr.states[(i, 0)] = goal;
+            tr.next_states[(i, 0)] = goal;
+            tr.rewards[i] = 0.0;
+        }
+        tr
+    };
+    let train = pin(task.sample(600, 11));
+    let test = pin(task.sample(200, 12));
+    let dims = Dims {
+        state: task.state_dim(),
+        action: task.action_dim,
+    };
+    let mut cfg = config(Mixer::Learned);
+    cfg.gp.num_inducing = 20;
+    cfg.gp.max_epochs = 20;
+    let mut model = HotGpModel::new(dims, cfg).unwrap();
+    model.fit(&train).unwrap();
+    let (s, a) = (test.states.as_ref(), test.actions.as_ref());
+    let p = model.predict(s, a, 0).unwrap();
+    let (t, d) = (p.t, p.t - 1);
+    for i in 0..p.n {
+        let (m, c) = (p.mean_of(i), p.cov_of(i));
+        assert_eq!(m[0], 0.0, "Δ of the fixed coordinate");
+        assert_eq!(m[d], 0.0, "constant reward");
+        for j in [0, d] {
+            for k in (0..t).filter(|k| *k != j) {
+                assert_eq!(c[j * t + k], 0.0, "cov[{j},{k}] at point {i}");
+            }
+            assert!(c[j * t + j] > 0.0 && c[j * t + j] <= 1e-18, "var[{j}] {}", c[j * t + j]);
+        }
+        // The other outputs are still modelled.
+        assert!(c[t + 1] > 1e-6, "var[1] {}", c[t + 1]);
+    }
+    let (nn_mean, nn_var) = model.predict_nn(s, a).unwrap();
+    assert!((0..p.n).all(|i| nn_mean[(i, 0)] == 0.0 && nn_var[(i, 0)] <= 1e-18));
+    let rollout = |rule: Rule| model.rollout(s, a, &RolloutRule::Draw(rule), None, 5, false).unwrap();
+    let hot = rollout(Rule::HotGp {
+        q_lo: 0.5,
+        q_hi: 1.0,
+        sample_state: false,
+        reward_scale: RewardScale::StdDev,
+    });
+    let mean = rollout(Rule::Mean);
+    let sample = rollout(Rule::Sample);
+    for i in 0..test.len() {
+        assert_eq!(hot.rewards[i], 0.0);
+        assert_eq!(sample.rewards[i], 0.0);
+        assert_eq!(hot.next_states[(i, 0)], goal);
+        assert_eq!(sample.next_states[(i, 0)], goal);
+        // Σ_sr = 0: the optimistic (constant) reward shifts no state.
+        for j in 0..d {
+            assert_eq!(hot.next_states[(i, j)], mean.next_states[(i, j)], "state {j} at {i}");
+        }
+    }
+    // The record survives a snapshot.
+    let restored = HotGpModel::from_bytes(&model.to_bytes().unwrap()).unwrap();
+    assert_eq!(restored.predict(s, a, 0).unwrap(), p);
 }
