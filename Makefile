@@ -48,7 +48,7 @@ bench: setup
 	./target/release/hotgp-tool bench --out runs/bench_rust.json
 	$(PY) bench/gpytorch_bench.py --out runs/bench_gpytorch.json
 	$(PY) bench/report.py runs/bench_rust.json runs/bench_gpytorch.json
-	$(PY) bench/interleaved.py --rounds 5 --out runs/bench_interleaved.json
+	$(PY) bench/interleaved.py --rounds 9 --out runs/bench_interleaved.json
 
 # hotgpd over Zenoh vs the same rollout in-process (HalfCheetah sizes), as a ratio; p50/p99
 # latency and the time a training loop sees for 100k rollouts per refit.

@@ -4,10 +4,12 @@ The shared 2-core machines here change speed by up to ~1.5x over minutes (measur
 same ``hotgp-tool bench`` gave 98.8k and 65.2k transitions/s a few minutes apart), so two
 benchmarks run one after the other can land in different speed windows. This script
 alternates short runs of ``hotgp-tool bench --parts pred,elbo`` and ``gpytorch_bench.py
---parts pred,elbo`` for ``--rounds`` rounds and reports each round's ratio and the median.
+--parts pred,elbo`` for ``--rounds`` rounds and reports each round's ratio, the median and
+the quartiles. The order flips every round (Rust first, then GPyTorch first, ...), so a
+steady drift in speed over a pair of rounds favours neither side.
 
 Run from the repo root (``make bench`` does, after the one-shot run):
-  .venv/bin/python bench/interleaved.py --rounds 5 --out runs/bench_interleaved.json
+  .venv/bin/python bench/interleaved.py --rounds 9 --out runs/bench_interleaved.json
 """
 
 from __future__ import annotations
@@ -41,8 +43,12 @@ def main() -> None:
         sys.exit(f"{TOOL} is missing: run `cargo build --release -p hotgp-tool` first")
     rounds = []
     for k in range(args.rounds):
-        rust = run_json([str(TOOL), "bench", "--parts", "pred,elbo", "--refit-n", "0"])
-        torch = run_json([sys.executable, str(TORCH_BENCH), "--parts", "pred,elbo"])
+        rust_cmd = [str(TOOL), "bench", "--parts", "pred,elbo", "--refit-n", "0"]
+        torch_cmd = [sys.executable, str(TORCH_BENCH), "--parts", "pred,elbo"]
+        if k % 2 == 0:
+            rust, torch = run_json(rust_cmd), run_json(torch_cmd)
+        else:
+            torch, rust = run_json(torch_cmd), run_json(rust_cmd)
         r = {
             "rust_pred_tps": rust["rust_pred_tps"],
             "gpytorch_pred_tps": torch["gpytorch_pred_tps"],
@@ -59,15 +65,19 @@ def main() -> None:
             f"({r['elbo_ratio']:.2f}x)",
             flush=True,
         )
-    summary = {
-        "rounds": rounds,
-        "median_pred_ratio": statistics.median(r["pred_ratio"] for r in rounds),
-        "median_elbo_ratio": statistics.median(r["elbo_ratio"] for r in rounds),
-    }
+    summary: dict[str, object] = {"rounds": rounds}
+    for key in ("pred_ratio", "elbo_ratio"):
+        values = [r[key] for r in rounds]
+        summary[f"median_{key}"] = statistics.median(values)
+        summary[f"quartiles_{key}"] = (
+            statistics.quantiles(values, n=4)[::2] if len(values) > 1 else [values[0]] * 2
+        )
+    q_pred, q_elbo = summary["quartiles_pred_ratio"], summary["quartiles_elbo_ratio"]
     print(
         f"median over {args.rounds} interleaved rounds: HOT-GP transitions/s "
-        f"{summary['median_pred_ratio']:.2f}x (goal >= 3x), ELBO step "
-        f"{summary['median_elbo_ratio']:.2f}x (goal >= 5x)"
+        f"{summary['median_pred_ratio']:.2f}x (quartiles {q_pred[0]:.2f}-{q_pred[1]:.2f}; "
+        f"goal >= 3x), ELBO step {summary['median_elbo_ratio']:.2f}x (quartiles "
+        f"{q_elbo[0]:.2f}-{q_elbo[1]:.2f}; goal >= 5x)"
     )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

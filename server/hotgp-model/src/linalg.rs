@@ -106,6 +106,31 @@ pub fn gemm(dst: &mut Mat<f64>, add: bool, a: MatRef<'_, f64>, b: MatRef<'_, f64
     clear_upper_registers();
 }
 
+/// `dst = alpha · a · b` for a product the caller knows to be symmetric (`W D Wᵀ`): only
+/// the lower triangle is computed (faer's triangular-output matmul, ~25% faster than the
+/// full GEMM at 100 × 256 × 100), then mirrored to the upper, so `dst` is exactly
+/// symmetric.
+pub fn gemm_symmetric(dst: &mut Mat<f64>, a: MatRef<'_, f64>, b: MatRef<'_, f64>, alpha: f64) {
+    use faer::linalg::matmul::triangular::{matmul, BlockStructure};
+    matmul(
+        dst.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        a,
+        BlockStructure::Rectangular,
+        b,
+        BlockStructure::Rectangular,
+        alpha,
+        Par::Seq,
+    );
+    clear_upper_registers();
+    for j in 0..dst.ncols() {
+        for i in j + 1..dst.nrows() {
+            dst[(j, i)] = dst[(i, j)];
+        }
+    }
+}
+
 /// `Σ aᵢ bᵢ` with eight independent partial sums: a plain fold is one serial chain of
 /// dependent adds (the compiler may not reorder float sums), ~4 cycles per element; this
 /// vectorizes and pipelines. (Per-column dot products of `W` were a fifth of a latent's
@@ -197,6 +222,26 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    /// The lower-triangle product mirrored matches the full GEMM (entries summed in
+    /// the same order up to blocking) and is exactly symmetric.
+    #[test]
+    fn gemm_symmetric_matches_the_full_product() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (m, b) = (37, 90);
+        let w = Mat::<f64>::from_fn(m, b, |_, _| rng.random::<f64>() - 0.5);
+        let wd = Mat::<f64>::from_fn(m, b, |i, j| w[(i, j)] * (1.0 + j as f64 / b as f64));
+        let mut full = Mat::<f64>::zeros(m, m);
+        gemm(&mut full, false, wd.as_ref(), w.transpose(), 0.7);
+        let mut sym = Mat::<f64>::from_fn(m, m, |_, _| f64::NAN);
+        gemm_symmetric(&mut sym, wd.as_ref(), w.transpose(), 0.7);
+        for j in 0..m {
+            for i in 0..m {
+                assert!((sym[(i, j)] - full[(i, j)]).abs() < 1e-12, "({i},{j})");
+                assert_eq!(sym[(i, j)], sym[(j, i)]);
+            }
+        }
+    }
 
     fn random_spd(n: usize, rng: &mut ChaCha8Rng) -> Mat<f64> {
         let b = Mat::<f64>::from_fn(n, n, |_, _| rng.random::<f64>() - 0.5);

@@ -23,7 +23,9 @@
 use faer::{Mat, MatRef};
 
 use crate::kernel::{ensure_shape, KernelEval, Matern52};
-use crate::linalg::{cholesky_backward_from_product, cholesky_jittered, dot, gemm, solve_lower, solve_lower_transpose};
+use crate::linalg::{
+    cholesky_backward_from_product, cholesky_jittered, dot, gemm, gemm_symmetric, solve_lower, solve_lower_transpose,
+};
 use crate::ModelError;
 
 /// Parameters of one latent, in constrained form.
@@ -227,9 +229,9 @@ impl Latent {
         let u_bar = &mut fw.u_bar;
         if uniform {
             let v = var_bar.first().copied().unwrap_or(0.0);
-            gemm(u_bar, false, fw.w.as_ref(), fw.w.transpose(), v);
+            gemm_symmetric(u_bar, fw.w.as_ref(), fw.w.transpose(), v);
         } else {
-            gemm(u_bar, false, fw.scratch.as_ref(), fw.w.transpose(), 1.0);
+            gemm_symmetric(u_bar, fw.scratch.as_ref(), fw.w.transpose(), 1.0);
         }
         // C̄ = 2 Ū C, lower part, plus the KL gradient C − diag(1/C_ii).
         let mut c_bar = Mat::<f64>::zeros(mm, mm);
