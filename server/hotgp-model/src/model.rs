@@ -222,6 +222,11 @@ pub(crate) struct Normalizers {
 /// covariance stays positive definite (Cholesky, NLL, conditioning on a constant reward).
 const CONSTANT_OUTPUT_REL_STD: f64 = 1e-9;
 
+/// The standard deviation a constant output with this value is predicted with.
+fn constant_output_sd(value: f64) -> f64 {
+    CONSTANT_OUTPUT_REL_STD * value.abs().max(1.0)
+}
+
 /// Columns of `y` whose entries are all equal.
 fn constant_columns(y: MatRef<'_, f64>) -> Vec<bool> {
     (0..y.ncols())
@@ -237,7 +242,7 @@ fn constant_columns(y: MatRef<'_, f64>) -> Vec<bool> {
 fn pin_constant_outputs(p: &mut Prediction, constant: &[bool], value: &[f64]) {
     let t = p.t;
     for (j, _) in constant.iter().enumerate().filter(|(_, c)| **c) {
-        let sd = CONSTANT_OUTPUT_REL_STD * value[j].abs().max(1.0);
+        let sd = constant_output_sd(value[j]);
         for i in 0..p.n {
             p.mean[i * t + j] = value[j];
             let c = &mut p.cov[i * t * t..(i + 1) * t * t];
@@ -509,7 +514,6 @@ impl HotGpModel {
         let (m, lv) = self.nn.predict(x.as_ref())?;
         let t = self.dims.output();
         let pinned = |j: usize| norm.constant_outputs.get(j).copied().unwrap_or(false);
-        let const_sd = |j: usize| CONSTANT_OUTPUT_REL_STD * norm.target.mean[j].abs().max(1.0);
         let mean = Mat::from_fn(x.nrows(), t, |i, j| {
             if pinned(j) {
                 norm.target.mean[j]
@@ -519,7 +523,7 @@ impl HotGpModel {
         });
         let var = Mat::from_fn(x.nrows(), t, |i, j| {
             if pinned(j) {
-                const_sd(j).powi(2)
+                constant_output_sd(norm.target.mean[j]).powi(2)
             } else {
                 norm.target.std[j].powi(2) * lv[(i, j)].exp()
             }
@@ -539,7 +543,7 @@ impl HotGpModel {
     ) -> Result<Rollout, ModelError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let pred = self.predict(states, actions, seed.wrapping_add(1))?;
-        let y = match rule {
+        let mut y = match rule {
             RolloutRule::Draw(r) => draw(r, &pred, eta, &mut rng)?,
             RolloutRule::HucrlSearch {
                 beta,
@@ -556,7 +560,6 @@ impl HotGpModel {
             }
         };
         let (n, t, d) = (states.nrows(), self.dims.output(), self.dims.state);
-        let mut y = y;
         if let Some(norm) = &self.norm {
             // Draws put ~1e-9 of noise on a constant output: make it exact.
             for (j, _) in norm.constant_outputs.iter().enumerate().filter(|(_, c)| **c) {
