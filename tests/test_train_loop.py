@@ -129,6 +129,51 @@ def test_cli_rejects_unknown_config_key() -> None:
     assert "unknown config key" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_model_set_builds_nested_json_overrides() -> None:
+    from hotgp.cli import parse_model_sets
+
+    got = parse_model_sets(
+        ["mlp.nll_beta=0", "mlp.hidden=64", "residual_scaling=none", "gp.lr=null", "a.b.c=true"]
+    )
+    assert got == {
+        "mlp": {"nll_beta": 0, "hidden": 64},
+        "residual_scaling": "none",
+        "gp": {"lr": None},
+        "a": {"b": {"c": True}},
+    }
+
+
+@pytest.mark.parametrize(
+    ("items", "needle"),
+    [
+        (["mlp.hidden"], "expects key.sub=value"),
+        (["mlp..hidden=3"], "expects key.sub=value"),
+        (["mlp=3", "mlp.hidden=4"], "already set to a value"),
+        (["mlp.hidden=4", "mlp=3"], "already set as a section"),
+    ],
+)
+def test_model_set_rejects_malformed_items(items: list[str], needle: str) -> None:
+    from hotgp.cli import CliError, parse_model_sets
+
+    with pytest.raises(CliError, match=needle):
+        parse_model_sets(items)
+
+
+def test_cli_model_set_reaches_the_server_and_its_refusal_is_printed(
+    tmp_path: Path, hotgpd: Any
+) -> None:
+    # A valid key with an invalid value: only the server can refuse it, so the refusal
+    # shows that the override travelled; the CLI prints it without a traceback.
+    args = ["train", "--task", "sparse-reacher", "--method", "mean", "--endpoint", hotgpd.endpoint]
+    for k, v in {**TINY, "total_steps": 10, "initial_exploration_steps": 20}.items():
+        args += ["--set", f"{k}={v}"]
+    args += ["--run-dir", str(tmp_path / "run"), "--no-progress"]
+    proc = _cli(*args, "--model-set", "gp.num_inducing=0")
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "INVALID_ARGUMENT" in proc.stderr and "num_inducing" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
 def test_ppo_baseline_stops_at_its_budget(tmp_path: Path) -> None:
     cfg = resolve(
         "reacher", "ppo", seed=0, total_steps=200, eval_interval_steps=100, eval_episodes=2

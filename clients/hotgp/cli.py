@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from hotgp.config import METHODS, TASK_HYPERPARAMS, TrainConfig, resolve
+from hotgp.errors import HotGpError
 
 DEMO: dict[str, Any] = {
     # A short budget that finishes well inside 15 minutes on 2 cores (measured: see README).
@@ -66,6 +67,35 @@ def parse_sets(items: Sequence[str]) -> dict[str, Any]:
         if key not in types:
             raise CliError(f"unknown config key {key!r}; valid keys: {sorted(types)}")
         out[key] = _coerce(raw.strip(), types[key], key)
+    return out
+
+
+def parse_model_sets(items: Sequence[str]) -> dict[str, Any]:
+    """``a.b=value`` pairs as a nested dict merged into the server's ``ModelConfig`` JSON.
+
+    Values are JSON where they parse as JSON (``0.5``, ``true``, ``null``) and strings
+    otherwise (``residual_scaling=none``). Key names are checked by the server, which
+    rejects unknown fields with a message naming them.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        path = [part.strip() for part in key.split(".")]
+        if not sep or not all(path):
+            raise CliError(f"--model-set expects key.sub=value, got {item!r}")
+        try:
+            value: Any = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw.strip()
+        node = out
+        for part in path[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise CliError(f"--model-set {item!r}: {part!r} was already set to a value")
+            node = child
+        if isinstance(node.get(path[-1]), dict):
+            raise CliError(f"--model-set {item!r}: {path[-1]!r} was already set as a section")
+        node[path[-1]] = value
     return out
 
 
@@ -146,6 +176,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from hotgp.train import RunOptions, train
 
     cfg = _config(args.task, args.method, args.steps, args.seed, parse_sets(args.set))
+    model_overrides = parse_model_sets(args.model_set)
     run_dir = Path(
         args.run_dir
         or f"runs/{cfg.task}/{cfg.method}/seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -155,6 +186,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         async_model=not args.sync_model,
         torch_threads=args.torch_threads,
         progress=not args.no_progress,
+        model_overrides=model_overrides,
     )
     needed = cfg.model_kind is not None
     with (
@@ -186,6 +218,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     sets = parse_sets(args.set)
     # Fail before starting anything.
     cfgs = [_config(args.task, method, args.steps, 0, sets) for method in args.methods]
+    parse_model_sets(args.model_set)
     needed = any(c.model_kind is not None for c in cfgs)
     base = Path(args.run_dir or f"runs/compare/{args.task}-{time.strftime('%Y%m%d-%H%M%S')}")
     base.mkdir(parents=True, exist_ok=True)
@@ -226,6 +259,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
                         cmd += ["--zenoh-config", zconf]
                     for item in args.set:
                         cmd += ["--set", item]
+                    for item in args.model_set:
+                        cmd += ["--model-set", item]
                     log = (base / f"{method}-seed{seed}.log").open("wb")
                     procs[(method, seed)] = subprocess.Popen(
                         cmd, stdout=log, stderr=subprocess.STDOUT
@@ -273,6 +308,14 @@ def _common(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="KEY=VALUE",
         help="override a config field (repeatable)",
+    )
+    p.add_argument(
+        "--model-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a server ModelConfig field, dotted for nested ones, e.g. "
+        "mlp.nll_beta=0 or gp.noise_rank=2 (repeatable; JSON values)",
     )
     p.add_argument("--torch-threads", type=int, default=1)
 
@@ -333,6 +376,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CliError as exc:
         print(f"hotgp: error: {exc}", file=sys.stderr)
         return 2
+    except HotGpError as exc:
+        # The server's typed error says what was wrong; a traceback would only bury it.
+        print(f"hotgp: hotgpd error: {exc}", file=sys.stderr)
+        return 2 if exc.code == "INVALID_ARGUMENT" else 1
     except KeyboardInterrupt:
         print("hotgp: interrupted", file=sys.stderr)
         return 130

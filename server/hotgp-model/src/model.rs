@@ -278,6 +278,19 @@ impl HotGpModel {
                 reason: "must be positive".into(),
             });
         }
+        config.gp.validate()?;
+        if config.gp_subsample < 2 {
+            return Err(ModelError::InvalidParameter {
+                name: "gp_subsample",
+                reason: "must be at least 2".into(),
+            });
+        }
+        if !config.auto_scaling_min_gain.is_finite() {
+            return Err(ModelError::InvalidParameter {
+                name: "auto_scaling_min_gain",
+                reason: "must be finite".into(),
+            });
+        }
         let nn = GaussianMlp::new(dims.input(), dims.output(), &config.mlp, config.seed)?;
         let ensemble = match config.kind {
             ModelKind::Ensemble => Some(GaussianEnsemble::new(

@@ -162,6 +162,66 @@ impl Default for GpConfig {
     }
 }
 
+impl GpConfig {
+    /// Reject values the fit cannot run with, naming the field (a create-time check, so a
+    /// bad config never reaches a fit).
+    pub fn validate(&self) -> Result<(), crate::ModelError> {
+        let bad = |name: &'static str, reason: &str| {
+            Err(crate::ModelError::InvalidParameter {
+                name,
+                reason: reason.into(),
+            })
+        };
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        let non_negative = |v: f64| v.is_finite() && v >= 0.0;
+        if self.num_latents == Some(0) {
+            return bad("gp.num_latents", "must be positive (or null for one per output)");
+        }
+        if self.num_inducing == 0 {
+            return bad("gp.num_inducing", "must be positive");
+        }
+        if self.batch_size == 0 {
+            return bad("gp.batch_size", "must be positive");
+        }
+        if self.window == 0 {
+            return bad("gp.window", "must be positive");
+        }
+        if self.lbfgs_memory == 0 {
+            return bad("gp.lbfgs_memory", "must be positive");
+        }
+        for (name, v) in [
+            ("gp.lr", self.lr),
+            ("gp.lbfgs_max_step", self.lbfgs_max_step),
+            ("gp.cg_tol", self.cg_tol),
+        ] {
+            if !positive(v) {
+                return bad(name, "must be a positive finite number");
+            }
+        }
+        for (name, v) in [
+            ("gp.tol", self.tol),
+            ("gp.kzz_jitter", self.kzz_jitter),
+            ("gp.latent_jitter", self.latent_jitter),
+            ("gp.output_jitter", self.output_jitter),
+            ("gp.noise_floor", self.noise_floor),
+        ] {
+            if !non_negative(v) {
+                return bad(name, "must be a finite number ≥ 0");
+            }
+        }
+        if !(self.max_jitter.is_finite() && self.max_jitter >= self.kzz_jitter) {
+            return bad("gp.max_jitter", "must be finite and at least kzz_jitter");
+        }
+        if !(self.init_signal_fraction > 0.0 && self.init_signal_fraction < 1.0) {
+            return bad("gp.init_signal_fraction", "must lie in (0, 1)");
+        }
+        if !(self.lr_final_fraction > 0.0 && self.lr_final_fraction <= 1.0) {
+            return bad("gp.lr_final_fraction", "must lie in (0, 1]");
+        }
+        Ok(())
+    }
+}
+
 /// Transform of the kernel's positive parameters (scale, lengthscales): log, so that
 /// Adam's steps are relative (see [`LogPositive`]); the noise keeps softplus with a floor.
 pub const KERNEL_POSITIVE: LogPositive = LogPositive;

@@ -422,3 +422,31 @@ fn lbfgs_fit_converges_and_beats_adam_on_equal_budget() {
         rep_adam.elbo
     );
 }
+
+#[test]
+fn bad_gp_configs_are_refused_at_creation_naming_the_field() {
+    use crate::model::{Dims, HotGpModel, ModelConfig};
+    let dims = Dims { state: 3, action: 1 };
+    type Set = fn(&mut ModelConfig);
+    let cases: [(&str, Set); 9] = [
+        ("gp.num_inducing", |c| c.gp.num_inducing = 0),
+        ("gp.num_latents", |c| c.gp.num_latents = Some(0)),
+        ("gp.batch_size", |c| c.gp.batch_size = 0),
+        ("gp.window", |c| c.gp.window = 0),
+        ("gp.lr", |c| c.gp.lr = f64::NAN),
+        ("gp.noise_floor", |c| c.gp.noise_floor = -1.0),
+        ("gp.max_jitter", |c| c.gp.max_jitter = c.gp.kzz_jitter / 2.0),
+        ("gp.init_signal_fraction", |c| c.gp.init_signal_fraction = 1.0),
+        ("gp_subsample", |c| c.gp_subsample = 1),
+    ];
+    for (field, set) in cases {
+        let mut cfg = ModelConfig::default();
+        set(&mut cfg);
+        match HotGpModel::new(dims, cfg) {
+            Err(crate::ModelError::InvalidParameter { name, .. }) => assert_eq!(name, field),
+            Err(e) => panic!("{field}: wrong error {e}"),
+            Ok(_) => panic!("{field}: accepted"),
+        }
+    }
+    assert!(HotGpModel::new(dims, ModelConfig::default()).is_ok());
+}
