@@ -7,6 +7,7 @@ import itertools
 import json
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -52,8 +53,19 @@ def _run(tmp_path: Path, hotgpd: Any, method: str, name: str, **extra: Any) -> A
     return cfg, result, status
 
 
-def test_hot_gp_loop_tiny_budget(tmp_path: Path, hotgpd: Any) -> None:
+@pytest.fixture
+def private_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A temp dir of its own, to see what a run leaves behind in the system's temp dir
+    (torch keeps one shared cache there; SB3's ``configure`` used to add a folder per run)."""
+    tmp = tmp_path / "systmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    return tmp
+
+
+def test_hot_gp_loop_tiny_budget(tmp_path: Path, hotgpd: Any, private_tmp: Path) -> None:
     cfg, result, status = _run(tmp_path, hotgpd, "hot-gp", "loop-hotgp")
+    assert not list(private_tmp.glob("SB3-*")), "SB3 made a log folder per run"
     run = result.run_dir
     for name in ("config.json", "metrics.csv", "refits.csv", "learning_curve.png", "summary.json"):
         assert (run / name).stat().st_size > 0, name
@@ -174,11 +186,12 @@ def test_cli_model_set_reaches_the_server_and_its_refusal_is_printed(
     assert "Traceback" not in proc.stderr
 
 
-def test_ppo_baseline_stops_at_its_budget(tmp_path: Path) -> None:
+def test_ppo_baseline_stops_at_its_budget(tmp_path: Path, private_tmp: Path) -> None:
     cfg = resolve(
         "reacher", "ppo", seed=0, total_steps=200, eval_interval_steps=100, eval_episodes=2
     )
     result = train(cfg, RunOptions(run_dir=tmp_path / "ppo", progress=False))
+    assert not list(private_tmp.glob("SB3-*")), "SB3 made a log folder per run"
     steps = [int(r["step"]) for r in _rows(tmp_path / "ppo" / "metrics.csv")]
     assert steps == [0, 100, 200]
     assert result.model_version == 0 and np.isfinite(result.final_return)

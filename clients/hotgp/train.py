@@ -40,7 +40,7 @@ import torch
 from numpy.typing import NDArray
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.logger import configure as configure_sb3_logger
+from stable_baselines3.common.logger import Logger as Sb3Logger
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from hotgp import tasks
@@ -469,7 +469,8 @@ def _make_sac(cfg: TrainConfig, env: gym.Env) -> SAC:
         device="cpu",
         verbose=0,
     )
-    sac.set_logger(configure_sb3_logger(None, []))
+    # SB3's configure() makes a /tmp/SB3-<date> folder per call even with no outputs.
+    sac.set_logger(Sb3Logger(folder=None, output_formats=[]))
     return sac
 
 
@@ -744,6 +745,7 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
         device="cpu",
         verbose=0,
     )
+    ppo.set_logger(Sb3Logger(folder=None, output_formats=[]))  # see _make_sac
     started = time.perf_counter()
     timings = Timings()
 
