@@ -85,10 +85,19 @@ def test_hot_gp_loop_tiny_budget(tmp_path: Path, hotgpd: Any, private_tmp: Path)
     q = [float(r["q_lo"]) for r in refits]
     assert q[0] == pytest.approx(cfg.q_lo_start)
     assert all(b > a for a, b in itertools.pairwise(q))
+    # Each refit's data ends where it was requested; its real reward is the mean over the
+    # steps since the previous request (0/1 rewards: a whole number of successes).
+    at = [int(r["requested_at_step"]) for r in refits]
+    assert at == [k * cfg.refit_every for k in range(len(refits))]
+    windows = [cfg.initial_exploration_steps] + [cfg.refit_every] * (len(refits) - 1)
+    for r, n in zip(refits, windows, strict=True):
+        hits = float(r["real_reward_mean"]) * n
+        assert 0 <= hits <= n and hits == pytest.approx(round(hits), abs=1e-6), (r, n)
 
     evals = _rows(run / "metrics.csv")
     assert [int(r["step"]) for r in evals] == [0, 100, 200]
     assert all(np.isfinite(float(r["eval_return"])) for r in evals)
+    assert all(float(r["eval_return_se"]) == 0.0 for r in evals)  # one episode: no spread
     assert int(evals[-1]["sac_updates"]) > 0
     # Real-data ratio 0: SAC's updates sampled imagined rows only.
     assert result.sac_rows_real == 0
@@ -232,3 +241,34 @@ def test_compare_methods_by_seeds(tmp_path: Path, hotgpd: Any) -> None:
         for seed in (0, 1):
             assert (base / method / f"seed{seed}" / "metrics.csv").exists()
     assert "final return" in proc.stdout
+
+
+def test_demo_runs_the_main_job_with_its_own_server(tmp_path: Path) -> None:
+    # The README's main job end to end (it starts and stops its own hotgpd), on a tiny
+    # budget: the user's --set items come after the demo's own and win.
+    from hotgp.cli import DEMO
+
+    run = tmp_path / "demo"
+    args = ["demo", "--run-dir", str(run), "--no-progress"]
+    for k, v in {**TINY, "eval_episodes": 2}.items():
+        args += ["--set", f"{k}={v}"]
+    for k, v in {"mlp.hidden": 32, "mlp.layers": 2, "gp.num_inducing": 16}.items():
+        args += ["--model-set", f"{k}={v}"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "hotgp", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    cfg = json.loads((run / "config.json").read_text())["train"]
+    assert (cfg["task"], cfg["method"]) == (DEMO["task"], DEMO["method"])
+    assert cfg["eval_episodes"] == 2 and cfg["rollouts_per_refit"] == TINY["rollouts_per_refit"]
+    rows = _rows(run / "metrics.csv")
+    assert [int(r["step"]) for r in rows] == [0, 100, 200]
+    assert (run / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    # The summary line reads the final return against the untrained policy's.
+    first = float(rows[0]["eval_return"])
+    assert f"return {first:.3f} at step 0" in proc.stdout, proc.stdout
+    assert (run / "hotgpd-data" / "hotgpd.sqlite3").stat().st_size > 0

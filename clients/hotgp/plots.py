@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,16 +16,52 @@ import numpy as np
 from scipy import stats
 
 
-def plot_run(rows: Sequence[Mapping[str, Any]], path: Path, title: str) -> None:
-    """Evaluation return against real steps for one run."""
-    fig, ax = plt.subplots(figsize=(6, 4))
+def plot_run(
+    rows: Sequence[Mapping[str, Any]],
+    refit_rows: Sequence[Mapping[str, Any]],
+    path: Path,
+    title: str,
+) -> None:
+    """One run: evaluation return against real steps and, for model-based runs, the reward
+    per step the learner was shown (imagined) against what the policy got (real).
+
+    The return carries ± one standard error over the evaluation episodes; the dashed line
+    is the untrained policy's return (step 0), the level a run has to beat.
+    """
+    model_based = any(math.isfinite(float(r.get("real_reward_mean", "nan"))) for r in refit_rows)
+    fig, axes = plt.subplots(
+        2 if model_based else 1, 1, figsize=(6.5, 6.5 if model_based else 4), sharex=True
+    )
+    ax = axes[0] if model_based else axes
     if rows:
         steps = [r["step"] for r in rows]
-        ax.plot(steps, [r["eval_return"] for r in rows], marker="o", lw=1.5)
-    ax.set_xlabel("real environment steps")
-    ax.set_ylabel("evaluation return (deterministic)")
+        ret = np.array([float(r["eval_return"]) for r in rows])
+        se = np.array([float(r.get("eval_return_se", 0.0)) for r in rows])
+        ax.errorbar(steps, ret, yerr=se, marker="o", lw=1.5, capsize=3, label="evaluation")
+        ax.axhline(ret[0], color="grey", ls="--", lw=1, label="untrained policy (step 0)")
+        ax.legend(fontsize=8)
+    ax.set_ylabel("return (deterministic, ± s.e.)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
+    if model_based:
+        ax2 = axes[1]
+        # Each refit's data ends at the step it was requested at; its rollouts start there.
+        at = [int(r.get("requested_at_step", r["step"])) for r in refit_rows]
+        ax2.plot(
+            at,
+            [float(r["imagined_reward_mean"]) for r in refit_rows],
+            marker=".",
+            label="imagined (each refit's optimistic rollouts)",
+        )
+        # A refit's real reward is over the steps since the previous one: plot it at their
+        # middle (the first refit's are the initial exploration, shown at step 0).
+        mids = [(prev + s) / 2 for prev, s in zip([0, *at[:-1]], at, strict=True)]
+        real = [float(r["real_reward_mean"]) for r in refit_rows]
+        ax2.plot(mids, real, marker=".", label="real (the policy's steps)")
+        ax2.set_ylabel("reward per step")
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=8)
+    (axes[-1] if model_based else ax).set_xlabel("real environment steps")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -238,6 +238,8 @@ class ModelUpdate:
     """One refit and its imagined transitions."""
 
     refit_index: int
+    step: int
+    """The real step at which the refit was requested (its data ends there)."""
     version: int
     fit: Any
     q_lo: float | None
@@ -249,6 +251,8 @@ class ModelUpdate:
     seconds_push: float
     seconds_fit: float
     seconds_rollout: float
+    real_reward_mean: float
+    """Mean reward of the real steps pushed with this refit (NaN when none were)."""
 
 
 def _request_seed(seed: int, *path: int) -> int:
@@ -261,12 +265,14 @@ def model_update(
     cfg: TrainConfig,
     spec: tasks.TaskSpec,
     refit_index: int,
+    step: int,
     batch: tuple[Array, Array, Array, Array],
     start_states: Array,
     actor: torch.nn.Module,
     unscale: Callable[[Array], Array],
 ) -> ModelUpdate:
-    """Push ``batch``, refit, and roll ``start_states`` out ``cfg.horizon`` steps.
+    """Push ``batch`` (the real steps up to ``step``), refit, and roll ``start_states`` out
+    ``cfg.horizon`` steps.
 
     ``actor`` is a private copy of the policy (the learner keeps training the original in
     the main thread), ``unscale`` maps its [-1, 1] actions to the environment's bounds.
@@ -314,6 +320,7 @@ def model_update(
     cat = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in out.items()}
     return ModelUpdate(
         refit_index=refit_index,
+        step=step,
         version=version,
         fit=report,
         q_lo=params.get("q_lo"),
@@ -325,6 +332,7 @@ def model_update(
         seconds_push=t1 - t0,
         seconds_fit=t2 - t1,
         seconds_rollout=t3 - t2,
+        real_reward_mean=float(np.mean(batch[3])) if len(batch[3]) else float("nan"),
     )
 
 
@@ -333,8 +341,12 @@ def model_update(
 
 def evaluate(
     act: Callable[[Array], Array], env: gym.Env, episodes: int, seed: int
-) -> tuple[float, float]:
-    """Mean return and success rate of deterministic episodes."""
+) -> tuple[float, float, float]:
+    """Mean return, success rate and the mean's standard error over deterministic episodes.
+
+    Episode ``ep`` always resets with ``seed + ep``, so every evaluation of a run faces the
+    same starts (targets, on Reacher) and the curve compares like with like.
+    """
     returns, successes = [], []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
@@ -346,7 +358,8 @@ def evaluate(
             done = term or trunc
         returns.append(total)
         successes.append(success)
-    return float(np.mean(returns)), float(np.mean(successes))
+    se = float(np.std(returns, ddof=1) / np.sqrt(episodes)) if episodes > 1 else 0.0
+    return float(np.mean(returns)), float(np.mean(successes)), se
 
 
 @dataclass
@@ -405,8 +418,8 @@ class RunLog:
         self.refit_rows.append(row)
         _write_csv(self.run_dir / "refits.csv", self.refit_rows)
         if self.writer is not None:
-            for k in ("seconds_fit", "seconds_rollout", "imagined_reward_mean"):
-                if k in row:
+            for k in ("seconds_fit", "seconds_rollout", "imagined_reward_mean", "real_reward_mean"):
+                if k in row and math.isfinite(float(row[k])):
                     self.writer.add_scalar(f"refit/{k}", row[k], row["step"])
 
     def close(self, title: str) -> None:
@@ -414,7 +427,7 @@ class RunLog:
             self.writer.close()
         from hotgp.plots import plot_run
 
-        plot_run(self.rows, self.run_dir / "learning_curve.png", title)
+        plot_run(self.rows, self.refit_rows, self.run_dir / "learning_curve.png", title)
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -437,6 +450,8 @@ class RunResult:
     """Summary of a finished run."""
 
     run_dir: Path
+    initial_return: float
+    """Evaluation return at step 0 (the untrained policy), to read the others against."""
     final_return: float
     best_return: float
     final_success: float
@@ -550,7 +565,7 @@ def train(
     q_lo: float | None = None
     last: dict[str, float] = {}
 
-    def submit() -> Future[ModelUpdate]:
+    def submit(step: int) -> Future[ModelUpdate]:
         nonlocal refits
         assert executor is not None and client is not None
         batch = data.unsent()
@@ -564,6 +579,7 @@ def train(
             cfg,
             spec,
             refits,
+            step,
             batch,
             data.s[idx].copy(),
             actor,
@@ -584,6 +600,7 @@ def train(
             {
                 "step": step,
                 "refit": up.refit_index,
+                "requested_at_step": up.step,
                 "version": up.version,
                 "q_lo": up.q_lo if up.q_lo is not None else float("nan"),
                 "num_transitions": int(getattr(up.fit, "num_transitions", 0)),
@@ -593,17 +610,18 @@ def train(
                 "seconds_rollout": round(up.seconds_rollout, 4),
                 "imagined": len(up.rewards),
                 "imagined_reward_mean": float(np.mean(up.rewards)) if len(up.rewards) else 0.0,
+                "real_reward_mean": up.real_reward_mean,
             }
         )
 
     if client is not None:
         client.create(spec.obs_dim, spec.act_dim, model_config(cfg, opts.model_overrides))
         with _timed(timings, "model_wait"):
-            absorb(submit().result(), 0)
+            absorb(submit(0).result(), 0)
 
     def do_eval(step: int) -> None:
         with _timed(timings, "evaluation"):
-            ret, succ = evaluate(
+            ret, succ, se = evaluate(
                 lambda o: act(o, deterministic=True), eval_env, cfg.eval_episodes, cfg.seed
             )
         wall = time.perf_counter() - started
@@ -611,6 +629,7 @@ def train(
             "step": step,
             "wall_seconds": round(wall, 3),
             "eval_return": ret,
+            "eval_return_se": se,
             "eval_success": succ,
             "model_version": version,
             "refits": refits,
@@ -646,7 +665,7 @@ def train(
                     if pending is not None:  # the previous refit must land first
                         with _timed(timings, "model_wait"):
                             absorb(pending.result(), step)
-                    pending = submit()
+                    pending = submit(step)
                     if not opts.async_model:
                         with _timed(timings, "model_wait"):
                             absorb(pending.result(), step)
@@ -707,6 +726,7 @@ def _result(
     returns = [r["eval_return"] for r in log.rows]
     result = RunResult(
         run_dir=opts.run_dir,
+        initial_return=float(returns[0]),
         final_return=float(returns[-1]),
         best_return=float(max(returns)),
         final_success=float(log.rows[-1]["eval_success"]),
@@ -755,12 +775,13 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
 
     def do_eval(step: int) -> None:
         with _timed(timings, "evaluation"):
-            ret, succ = evaluate(act, eval_env, cfg.eval_episodes, cfg.seed)
+            ret, succ, se = evaluate(act, eval_env, cfg.eval_episodes, cfg.seed)
         log.eval_row(
             {
                 "step": step,
                 "wall_seconds": round(time.perf_counter() - started, 3),
                 "eval_return": ret,
+                "eval_return_se": se,
                 "eval_success": succ,
             }
         )
