@@ -121,12 +121,12 @@ def test_model_free_sac_needs_no_server(tmp_path: Path) -> None:
     assert (tmp_path / "sac" / "learning_curve.png").exists()
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "hotgp", *args],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=timeout,
         check=False,
     )
 
@@ -224,13 +224,7 @@ def test_compare_methods_by_seeds(tmp_path: Path, hotgpd: Any) -> None:
     args += ["--run-dir", str(tmp_path / "cmp")]
     for k, v in sets.items():
         args += ["--set", f"{k}={v}"]
-    proc = subprocess.run(
-        [sys.executable, "-m", "hotgp", *args],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
+    proc = _cli(*args, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     base = tmp_path / "cmp"
     summary = json.loads((base / "summary.json").read_text())
@@ -254,13 +248,7 @@ def test_demo_runs_the_main_job_with_its_own_server(tmp_path: Path) -> None:
         args += ["--set", f"{k}={v}"]
     for k, v in {"mlp.hidden": 32, "mlp.layers": 2, "gp.num_inducing": 16}.items():
         args += ["--model-set", f"{k}={v}"]
-    proc = subprocess.run(
-        [sys.executable, "-m", "hotgp", *args],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
+    proc = _cli(*args, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cfg = json.loads((run / "config.json").read_text())["train"]
     assert (cfg["task"], cfg["method"]) == (DEMO["task"], DEMO["method"])
