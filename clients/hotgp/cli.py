@@ -197,7 +197,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         result = train(cfg, opts, client)
     print(
         f"{cfg.method} on {cfg.task}, seed {cfg.seed}: return {result.initial_return:.3f} at "
-        f"step 0, final {result.final_return:.3f} (best {result.best_return:.3f}, success {result.final_success:.0%}) after "
+        f"step 0, final {result.final_return:.3f} (best {result.best_return:.3f}, "
+        f"success {result.final_success:.0%}) after "
         f"{result.real_steps} steps in {result.wall_seconds:.0f} s "
         f"({1e3 * result.seconds_per_real_step:.1f} ms/step), model v{result.model_version}; "
         f"plot: {run_dir / 'learning_curve.png'}"
