@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,13 +27,18 @@ def plot_run(
     The return carries ± one standard error over the evaluation episodes; the dashed line
     is the untrained policy's return (step 0), the level a run has to beat.
     """
-    model_based = any(math.isfinite(float(r.get("real_reward_mean", "nan"))) for r in refit_rows)
-    fig, axes = plt.subplots(
-        2 if model_based else 1, 1, figsize=(6.5, 6.5 if model_based else 4), sharex=True
+    model_based = bool(refit_rows)  # model-free runs have no refits
+    fig, grid = plt.subplots(
+        2 if model_based else 1,
+        1,
+        figsize=(6.5, 6.5 if model_based else 4),
+        sharex=True,
+        squeeze=False,
     )
-    ax = axes[0] if model_based else axes
+    axes = grid[:, 0]
+    ax = axes[0]
     if rows:
-        steps = [r["step"] for r in rows]
+        steps = [int(r["step"]) for r in rows]
         ret = np.array([float(r["eval_return"]) for r in rows])
         se = np.array([float(r.get("eval_return_se", 0.0)) for r in rows])
         ax.errorbar(steps, ret, yerr=se, marker="o", lw=1.5, capsize=3, label="evaluation")
@@ -61,7 +65,7 @@ def plot_run(
         ax2.set_ylabel("reward per step")
         ax2.grid(alpha=0.3)
         ax2.legend(fontsize=8)
-    (axes[-1] if model_based else ax).set_xlabel("real environment steps")
+    axes[-1].set_xlabel("real environment steps")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
