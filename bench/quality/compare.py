@@ -1,6 +1,6 @@
 """Held-out quality of the Rust HOT-GP model against a skilled GPyTorch user's model.
 
-For each task: random-policy transitions (``collect.py``; the first 5000 train, the last
+For each task: random-policy transitions (``collect.py``; the first 5000 train, the next
 1000 are held out, so held-out points come from later episodes), three models fit on the
 same training set and scored on the same held-out set:
 
@@ -32,7 +32,14 @@ RMSE of pure model noise. The Gaussian metrics use the marginal over the other o
   random subsets of the same size that ignore the reward (``null_p95``: its 95th
   percentile; ``null_p``: the share of draws at least as large as the empirical norm).
   When ``null_p`` is large the empirical shift is not evidence of any coupling, and
-  the ratio to it measures noise;
+  the ratio to it measures noise. Those subsets are i.i.d., but a model's errors persist
+  along a trajectory, so ``block_null_p95``/``block_null_p`` also permute the reward
+  residuals between whole runs of ``SHIFT_NULL_BLOCK`` consecutive points: the null that
+  keeps that persistence;
+* supplementary (``long``, not a target): the same fits scored on ``N_LONG_TEST`` held-out
+  points (the official ones first, then the transitions after them), and the empirical
+  shift of each disjoint ``N_TEST``-point piece against the piece's model shift and
+  against the empirical shift of the other points;
 * fit wall time (seconds) and its ratio to GPyTorch's.
 
 Run from the repo root:
@@ -68,6 +75,9 @@ OUT_DIR = HERE / "out"
 RUST_TOOL = REPO / "target" / "release" / "hotgp-tool"
 N_TRAIN = 5000
 N_TEST = 1000
+# The official held-out set is the first N_TEST of these; the whole LONG_TEST (the
+# N_TEST plus the transitions after them) measures the shift with 10x less noise.
+N_LONG_TEST = 10000
 Q_LO = 0.5
 # E[r' - mu_r] / sigma_r for r' ~ N(mu_r, sigma_r^2) truncated to its upper half (q_lo = 0.5).
 UPPER_HALF_MEAN = float(norm.pdf(norm.ppf(Q_LO)) / (1.0 - Q_LO))
@@ -76,6 +86,10 @@ COVERAGE_TOLERANCE = 0.07
 SHIFT_RATIO_BAND = (0.5, 2.0)
 MAX_TIME_RATIO = 0.2
 SHIFT_NULL_DRAWS = 2000
+# Runs of consecutive held-out transitions the block-permutation null keeps together
+# (one Reacher-v5 episode): a model's errors persist along a trajectory, so 1000
+# transitions hold far fewer independent errors than 1000 iid draws.
+SHIFT_NULL_BLOCK = 50
 # NN weight decay per task (reference configs: 1e-5 on HalfCheetah, 5e-5 elsewhere).
 NN_WEIGHT_DECAY = {"HalfCheetah-v5": 1e-5}
 DEFAULT_WEIGHT_DECAY = 5e-5
@@ -94,10 +108,17 @@ def targets(data: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([data["next_states"] - data["states"], data["rewards"][:, None]], axis=1)
 
 
-def split(data: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def split(
+    data: dict[str, np.ndarray], n_test: int = N_TEST
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     train = {k: v[:N_TRAIN] for k, v in data.items()}
-    test = {k: v[N_TRAIN : N_TRAIN + N_TEST] for k, v in data.items()}
+    test = {k: v[N_TRAIN : N_TRAIN + n_test] for k, v in data.items()}
     return train, test
+
+
+def first_rows(pred: Prediction, n: int) -> Prediction:
+    """The first ``n`` held-out rows of a prediction."""
+    return Prediction(pred.mean[:n], pred.cov[:n], pred.fit_seconds, pred.extra)
 
 
 # --- metrics ---------------------------------------------------------------------------
@@ -131,6 +152,14 @@ def joint_coverage(y: np.ndarray, mean: np.ndarray, cov: np.ndarray, level: floa
     return float(((sol**2).sum(1) <= chi2.ppf(level, y.shape[1])).mean())
 
 
+def empirical_shift(y: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """Mean state residual over points with a positive reward residual, in RMSE units."""
+    resid = y - mean
+    e_s = resid[:, :-1]
+    rmse = np.sqrt((e_s**2).mean(0))
+    return e_s[resid[:, -1] > 0].mean(0) / np.where(rmse > 0, rmse, 1.0)
+
+
 def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
     """Model vs empirical state shift that goes with an upper-half reward (see module doc)."""
     resid = y - mean
@@ -143,7 +172,7 @@ def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[s
     ) / rmse
     upper = e_r > 0
     sub = e_s[upper] / rmse
-    emp = sub.mean(0)
+    emp = empirical_shift(y, mean)
     se = sub.std(0, ddof=1) / math.sqrt(len(sub))
     significant = np.abs(emp) > 2.0 * se
     emp_norm = float(np.linalg.norm(emp))
@@ -163,9 +192,19 @@ def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[s
     null_means = z[idx].mean(1)
     null_norms = np.linalg.norm(null_means, axis=1)
     null_centred = np.linalg.norm(null_means - z.mean(0), axis=1)
+    block_means = block_null_means(z, e_r, SHIFT_NULL_BLOCK, SHIFT_NULL_DRAWS, rng)
+    block_norms = np.linalg.norm(block_means, axis=1)
+    # A norm of a noisy vector is biased up by the noise: E|c + n|^2 = |c|^2 + E|n|^2.
+    # Centred on the mean residual, the block null's mean square estimates E|n|^2.
+    noise_sq = float(np.mean(np.sum((block_means - z.mean(0)) ** 2, axis=1)))
+    debiased = math.sqrt(max(centred_norm**2 - noise_sq, 0.0))
     return {
         "null_p95": float(np.quantile(null_norms, 0.95)),
         "null_p": float((null_norms >= emp_norm).mean()),
+        "block_null_p95": float(np.quantile(block_norms, 0.95)),
+        "block_null_p": float((block_norms >= emp_norm).mean()),
+        "debiased_centred_norm": debiased,
+        "norm_ratio_debiased": model_norm / debiased if debiased > 0 else float("inf"),
         "empirical_norm": emp_norm,
         "model_norm": model_norm,
         "centred_norm": centred_norm,
@@ -188,6 +227,31 @@ def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[s
     }
 
 
+def block_null_means(
+    z: np.ndarray, e_r: np.ndarray, block: int, draws: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Empirical shifts (draws x d) with the reward residuals moved to other runs of ``block``.
+
+    Each draw pairs the state residuals ``z`` (N x d, in RMSE units) of every run of
+    ``block`` consecutive points with the reward residuals of another run (a random
+    permutation of whole runs; a trailing partial run is dropped). That keeps the errors'
+    persistence along a trajectory and the share of upper-half rewards, and breaks any
+    reward-state coupling, so the draws are what the empirical shift looks like when there
+    is none. NaN with fewer than two runs.
+    """
+    runs = len(z) // block
+    if runs < 2:
+        return np.full((draws, z.shape[1]), np.nan)
+    zs = z[: runs * block]
+    er = e_r[: runs * block].reshape(runs, block)
+    means = np.zeros((draws, z.shape[1]))
+    for i in range(draws):
+        upper = er[rng.permutation(runs)].ravel() > 0
+        if upper.any():
+            means[i] = zs[upper].mean(0)
+    return means
+
+
 def reward_state_correlations(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
     """Held-out residual correlation of reward with each state dim vs the model's mean one."""
     resid = y - mean
@@ -205,8 +269,9 @@ def reward_state_correlations(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) 
     }
 
 
-def evaluate(y: np.ndarray, pred: Prediction) -> dict[str, Any]:
-    keep = varying_outputs(y)
+def evaluate(y: np.ndarray, pred: Prediction, keep: np.ndarray | None = None) -> dict[str, Any]:
+    """Every metric of the module doc on held-out targets ``y`` (rows of ``pred``)."""
+    keep = varying_outputs(y) if keep is None else keep
     if keep[-1] != y.shape[1] - 1:
         raise ValueError("the held-out reward is constant: the shift metric is undefined")
     # The marginal over the varying outputs (see the module doc); the reward stays last.
@@ -224,6 +289,43 @@ def evaluate(y: np.ndarray, pred: Prediction) -> dict[str, Any]:
     metrics["reward_state_corr"] = reward_state_correlations(y, mean, cov)
     metrics["extra"] = pred.extra
     return metrics
+
+
+def evaluate_long(y: np.ndarray, pred: Prediction) -> dict[str, Any]:
+    """The Gaussian and shift metrics on the whole long held-out set, plus the spread of
+    the empirical shift over its disjoint N_TEST-point pieces (the official set is the
+    first piece): how much of the official figure is noise."""
+    keep = varying_outputs(y[:N_TEST])  # the official set's outputs, so the sets agree
+    full = evaluate(y, pred, keep)
+    y, mean, cov = y[:, keep], pred.mean[:, keep], pred.cov[:, keep][:, :, keep]
+    pieces = []
+    for start in range(0, len(y) - N_TEST + 1, N_TEST):
+        rows = np.arange(start, start + N_TEST)
+        rest = np.setdiff1d(np.arange(len(y)), rows)
+        sh = optimistic_shift(y[rows], mean[rows], cov[rows])
+        piece = {
+            k: sh[k]
+            for k in (
+                "empirical_norm",
+                "model_norm",
+                "norm_ratio",
+                "cosine",
+                "block_null_p95",
+                "block_null_p",
+            )
+        }
+        # The same held-out data as an oracle: how well one piece's empirical shift
+        # predicts that of the other points (same model, same kind of episodes).
+        here, there = (empirical_shift(y[r], mean[r]) for r in (rows, rest))
+        piece["vs_rest_norm_ratio"] = float(np.linalg.norm(here) / np.linalg.norm(there))
+        piece["vs_rest_cosine"] = float(
+            here @ there / (np.linalg.norm(here) * np.linalg.norm(there))
+        )
+        pieces.append(piece)
+    return {k: full[k] for k in ("nll", "rmse", "cov50", "cov90", "shift")} | {
+        "n": len(y),
+        "pieces": pieces,
+    }
 
 
 # --- models ----------------------------------------------------------------------------
@@ -333,11 +435,15 @@ def pass_fail(res: dict[str, dict[str, Any]]) -> dict[str, bool]:
     return checks
 
 
+def spread(values: list[float]) -> str:
+    return f"{np.median(values):.2f} ({min(values):.2f}–{max(values):.2f})"
+
+
 def markdown(results: dict[str, Any]) -> str:
     lines = [
         (
             "| task | model | NLL/pt | RMSE | cov50 | cov90 | joint cov50/90 | shift ‖m‖/‖e‖ | cos "
-            "| median ratio (sig dims) | max\\|corr\\| pred / emp | ‖e‖ (null p95, p) "
+            "| median ratio (sig dims) | max\\|corr\\| pred / emp | ‖e‖ (null p95, p; block) "
             "| centred (null p95, p) | fit s | fit ratio vs GPyTorch |"
         ),
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -359,7 +465,10 @@ def markdown(results: dict[str, Any]) -> str:
                 f"{sh['cosine']:.2f}",
                 f"{sh['median_ratio_significant']:.2f} ({sh['n_significant']})",
                 f"{rc['max_abs_predicted']:.2f} / {rc['max_abs_empirical']:.2f}",
-                f"{sh['empirical_norm']:.3f} ({sh['null_p95']:.3f}, {sh['null_p']:.2f})",
+                (
+                    f"{sh['empirical_norm']:.3f} ({sh['null_p95']:.3f}, {sh['null_p']:.2f}; "
+                    f"{sh['block_null_p95']:.3f}, {sh['block_null_p']:.2f})"
+                ),
                 f"{sh['centred_norm']:.3f} ({sh['null_centred_p95']:.3f}, {sh['null_centred_p']:.2f})",
                 f"{m['fit_seconds']:.1f}",
                 "" if math.isnan(ratio) else f"{ratio:.3f}",
@@ -373,8 +482,58 @@ def markdown(results: dict[str, Any]) -> str:
         "Every metric leaves out the outputs constant on the held-out set (see the module doc). "
         "‖e‖: the empirical shift's norm; null p95 and p: the same norm over random subsets "
         "of the same size that ignore the reward (p = share of subsets at least as large); "
+        f"block: the same with the reward residuals of whole runs of {SHIFT_NULL_BLOCK} "
+        "consecutive points permuted, which keeps the errors' persistence along a trajectory; "
         "centred: with the mean residual (bias) subtracted first."
     )
+    lines += [
+        "",
+        (
+            f"Long held-out set: the official {N_TEST} points and the {N_LONG_TEST - N_TEST} after "
+            f"them ({N_LONG_TEST} in all, same fits). Supplementary, not a target: the shift on "
+            f"{N_LONG_TEST} points has ~{math.sqrt(N_LONG_TEST / N_TEST):.0f}x less noise, and the "
+            f"{N_LONG_TEST // N_TEST} disjoint {N_TEST}-point pieces show how far the official "
+            "figure moves with the choice of held-out episodes. Piece vs rest: one piece's "
+            "empirical shift against that of the other points, for the same model: what a model "
+            "that knew the empirical shift of one held-out set exactly would score on another. "
+            "Debiased: the centred shift's norm with the noise's share taken out, "
+            "sqrt(‖c‖² − E‖n‖²), E‖n‖² from the block null (reliable with many runs, as here; "
+            "not on 1000 points)."
+        ),
+        "",
+        (
+            "| task | model | NLL/pt | cov50 | cov90 | ‖e‖ (block null p95, p) | ‖m‖ | ratio | cos "
+            "| debiased centred ‖e‖, ratio "
+            f"| per-{N_TEST} ‖e‖ min–max | per-{N_TEST} ratio min–max | pieces with block p < 0.05 "
+            "| piece vs rest: ‖e‖ ratio, cos (median, min–max) |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for task, res in results["tasks"].items():
+        for name, m in res.get("long", {}).items():
+            sh, pc = m["shift"], m["pieces"]
+            emp = [p["empirical_norm"] for p in pc]
+            rat = [p["norm_ratio"] for p in pc]
+            cells = [
+                task,
+                name,
+                f"{m['nll']:.3f}",
+                f"{m['cov50']:.3f}",
+                f"{m['cov90']:.3f}",
+                f"{sh['empirical_norm']:.3f} ({sh['block_null_p95']:.3f}, {sh['block_null_p']:.3f})",
+                f"{sh['model_norm']:.3f}",
+                f"{sh['norm_ratio']:.2f}",
+                f"{sh['cosine']:.2f}",
+                f"{sh['debiased_centred_norm']:.3f}, {sh['norm_ratio_debiased']:.2f}",
+                f"{min(emp):.3f}–{max(emp):.3f}",
+                f"{min(rat):.2f}–{max(rat):.2f}",
+                f"{sum(p['block_null_p'] < 0.05 for p in pc)} of {len(pc)}",
+                spread([p["vs_rest_norm_ratio"] for p in pc])
+                + "; "
+                + spread([p["vs_rest_cosine"] for p in pc]),
+            ]
+            lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
     for task, res in results["tasks"].items():
         const = next(iter(res["models"].values()), {}).get("constant_outputs", [])
         if const:
@@ -435,12 +594,14 @@ def load_part(
 
 def run_task(task: str, args: argparse.Namespace, gp_epochs: int, tool_sha: str | None) -> dict:
     """Fit (or reload with ``--resume``) every model on one task and score it."""
-    data = collect.load_or_collect(task, N_TRAIN + N_TEST, args.data_seed)
-    train, test = split(data)
-    y = targets(test)
+    data = collect.load_or_collect(task, N_TRAIN + N_LONG_TEST, args.data_seed)
+    # Every model predicts the long set; the official metrics use its first N_TEST rows.
+    train, test = split(data, N_LONG_TEST)
+    y_long = targets(test)
+    y = y_long[:N_TEST]
     res: dict[str, Any] = {"models": {}}
     preds: dict[str, Prediction] = {}
-    common = {"seed": args.seed, "data_seed": args.data_seed}
+    common = {"seed": args.seed, "data_seed": args.data_seed, "n_long_test": N_LONG_TEST}
     if not args.skip_rust:
         key = {**common, "rust_tool_sha256": tool_sha}
         if args.rust_config:
@@ -474,14 +635,17 @@ def run_task(task: str, args: argparse.Namespace, gp_epochs: int, tool_sha: str 
         gp.extra["load_average_1min"] = {"before": load, "after": os.getloadavg()[0]}
         preds["gpytorch"], preds["nn-head"] = gp, head
         save_part(args.out_dir, task, "gpytorch", key, {"gpytorch": gp, "nn-head": head})
+    res["long"] = {}
     for name, pred in preds.items():
-        res["models"][name] = evaluate(y, pred)
+        res["models"][name] = evaluate(y, first_rows(pred, N_TEST))
+        if name in ("rust", "gpytorch"):
+            res["long"][name] = evaluate_long(y_long, pred)
     if "rust" in res["models"]:
         res["pass_fail"] = pass_fail(res["models"])
     arrays = {
         f"{name}_{k}": v for name, p in preds.items() for k, v in (("mean", p.mean), ("cov", p.cov))
     }
-    np.savez_compressed(args.out_dir / f"predictions_{task}.npz", y=y, **arrays)
+    np.savez_compressed(args.out_dir / f"predictions_{task}.npz", y=y_long, **arrays)
     summary = ", ".join(f"{k} nll {v['nll']:.3f}" for k, v in res["models"].items())
     print(f"[{task}] done: {summary}", flush=True)
     return res
