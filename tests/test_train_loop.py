@@ -93,6 +93,15 @@ def test_hot_gp_loop_tiny_budget(tmp_path: Path, hotgpd: Any, private_tmp: Path)
     for r, n in zip(refits, windows, strict=True):
         hits = float(r["real_reward_mean"]) * n
         assert 0 <= hits <= n and hits == pytest.approx(round(hits), abs=1e-6), (r, n)
+    # The rollouts start from states drawn uniformly from all real data up to the request:
+    # their recorded reward is a mean of rollouts_per_refit draws from that buffer.
+    seen, total = 0.0, 0
+    for r, n in zip(refits, windows, strict=True):
+        seen, total = seen + float(r["real_reward_mean"]) * n, total + n
+        p, got = seen / total, float(r["start_reward_mean"])
+        k = cfg.rollouts_per_refit
+        assert got * k == pytest.approx(round(got * k), abs=1e-6), r
+        assert abs(got - p) <= 5 * np.sqrt(p * (1 - p) / k) + 1e-12, (r, p)
 
     evals = _rows(run / "metrics.csv")
     assert [int(r["step"]) for r in evals] == [0, 100, 200]

@@ -61,7 +61,16 @@ def plot_run(
         # middle (the first refit's are the initial exploration, shown at step 0).
         mids = [(prev + s) / 2 for prev, s in zip([0, *at[:-1]], at, strict=True)]
         real = [float(r["real_reward_mean"]) for r in refit_rows]
-        ax2.plot(mids, real, marker=".", label="real (the policy's steps)")
+        ax2.plot(mids, real, marker=".", label="real (the policy's latest steps)")
+        # The rollouts start from states drawn from all real data, so the like-for-like
+        # real figure is the reward recorded there (older runs' logs lack the column).
+        if all("start_reward_mean" in r for r in refit_rows):
+            ax2.plot(
+                at,
+                [float(r["start_reward_mean"]) for r in refit_rows],
+                marker=".",
+                label="real, at the rollouts' start states (all real data)",
+            )
         ax2.set_ylabel("reward per step")
         ax2.grid(alpha=0.3)
         ax2.legend(fontsize=8)

@@ -253,6 +253,9 @@ class ModelUpdate:
     seconds_rollout: float
     real_reward_mean: float
     """Mean reward of the real steps pushed with this refit (NaN when none were)."""
+    start_reward_mean: float
+    """Mean real reward recorded at the rollouts' start states (drawn from all real data,
+    so this, not ``real_reward_mean``, is what the imagined reward compares with)."""
 
 
 def _request_seed(seed: int, *path: int) -> int:
@@ -268,12 +271,14 @@ def model_update(
     step: int,
     batch: tuple[Array, Array, Array, Array],
     start_states: Array,
+    start_rewards: Array,
     actor: torch.nn.Module,
     unscale: Callable[[Array], Array],
 ) -> ModelUpdate:
     """Push ``batch`` (the real steps up to ``step``), refit, and roll ``start_states`` out
     ``cfg.horizon`` steps.
 
+    ``start_rewards`` are the real rewards recorded at ``start_states`` (for the log).
     ``actor`` is a private copy of the policy (the learner keeps training the original in
     the main thread), ``unscale`` maps its [-1, 1] actions to the environment's bounds.
     """
@@ -333,6 +338,7 @@ def model_update(
         seconds_fit=t2 - t1,
         seconds_rollout=t3 - t2,
         real_reward_mean=float(np.mean(batch[3])) if len(batch[3]) else float("nan"),
+        start_reward_mean=float(np.mean(start_rewards)) if len(start_rewards) else float("nan"),
     )
 
 
@@ -582,6 +588,7 @@ def train(
             step,
             batch,
             data.s[idx].copy(),
+            data.r[idx].copy(),
             actor,
             sac.policy.unscale_action,
         )
@@ -611,6 +618,7 @@ def train(
                 "imagined": len(up.rewards),
                 "imagined_reward_mean": float(np.mean(up.rewards)) if len(up.rewards) else 0.0,
                 "real_reward_mean": up.real_reward_mean,
+                "start_reward_mean": up.start_reward_mean,
             }
         )
 
