@@ -91,3 +91,96 @@ def test_debiased_norm_removes_most_of_the_noise_bias(coupling: float) -> None:
     debiased = np.mean([d["debiased_centred_norm"] for d in draws])
     assert raw - truth > 0.03, (raw, truth)  # the plain norm is biased up by the noise
     assert abs(debiased - truth) < 0.5 * (raw - truth), (debiased, raw, truth)
+
+
+def sign_flipping(
+    rng: np.random.Generator, n: int, kappa: float, model_kappa: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals whose reward couples to state dim 0 with a sign that flips with the input
+    (as Reacher-v5's does), and a model with coupling ``model_kappa`` of that shape.
+
+    The state residuals persist along runs of BLOCK points; the reward is
+    ``kappa * u_n * z_n0`` plus noise with ``u_n = ±1``. Returns (y, mean, cov) with
+    the residuals as ``y`` (mean 0).
+    """
+    runs = n // BLOCK
+    z = np.repeat(rng.normal(size=(runs, D)), BLOCK, axis=0) + 0.3 * rng.normal(size=(n, D))
+    u = rng.choice([-1.0, 1.0], size=n)
+    reward = kappa * u * z[:, 0] + 0.5 * rng.normal(size=n)
+    var_s = 1.0 + 0.3**2
+    cov = np.zeros((n, D + 1, D + 1))
+    cov[:, np.arange(D), np.arange(D)] = var_s
+    cov[:, 0, D] = cov[:, D, 0] = model_kappa * u * var_s
+    # The reward's variance is the data's (or the model's, where that is larger, so the
+    # covariance stays positive definite): only the coupling differs.
+    cov[:, D, D] = max(kappa, model_kappa) ** 2 * var_s + 0.25
+    y = np.column_stack([z, reward])
+    return y, np.zeros_like(y), cov
+
+
+@pytest.mark.usefixtures("fewer_draws")
+def test_conditional_slope_is_one_for_the_right_coupling_and_blind_spots_of_the_shift() -> None:
+    rng = np.random.default_rng(3)
+    covered, slopes, shift_norms = 0, [], []
+    reps = 20
+    for _ in range(reps):
+        y, mean, cov = sign_flipping(rng, 2000, kappa=1.0, model_kappa=1.0)
+        c = compare.conditional_slope(y, mean, cov, draws=400)
+        covered += c["slope_lo"] <= 1.0 <= c["slope_hi"]
+        slopes.append(c["slope"])
+        assert c["r2_gain"] > 0.05, c
+        shift_norms.append(compare.optimistic_shift(y, mean, cov)["model_norm"])
+    assert covered >= 16, (covered, slopes)
+    assert abs(np.mean(slopes) - 1.0) < 0.05, slopes
+    # The sign flips with the input, so the average shift sees (almost) none of it.
+    assert max(shift_norms) < 0.1, shift_norms
+
+
+def test_conditional_slope_measures_how_wrong_the_coupling_is() -> None:
+    rng = np.random.default_rng(4)
+    # Half the coupling in Sigma_sr (the right Sigma_rr): the data move twice as far.
+    y, mean, cov = sign_flipping(rng, 5000, kappa=1.0, model_kappa=0.5)
+    assert compare.conditional_slope(y, mean, cov, draws=400)["slope"] == pytest.approx(
+        2.0, rel=0.15
+    )
+    # A coupling the data lack: slope near 0, and conditioning only adds error.
+    y, mean, cov = sign_flipping(rng, 5000, kappa=0.0, model_kappa=1.0)
+    c = compare.conditional_slope(y, mean, cov, draws=400)
+    assert c["slope_lo"] < 0.0 < c["slope_hi"] and abs(c["slope"]) < 0.1, c
+    assert c["r2_gain"] < 0.0
+    # No coupling in the model (diagonal covariance): undefined, not 0 or 1.
+    diag = np.broadcast_to(np.eye(D + 1), cov.shape)
+    assert np.isnan(compare.conditional_slope(y, mean, diag)["slope"])
+
+
+def test_exact_reward_delta_method_matches_monte_carlo() -> None:
+    import reward_oracle
+
+    rng = np.random.default_rng(5)
+    t = 11  # Reacher-v5: 10 state dims, reward last
+    for _ in range(3):
+        states = rng.normal(size=(1, 10))
+        states[0, reward_oracle.TIP] = rng.normal(size=2) * 0.15
+        actions = rng.normal(size=(1, 2)) * 0.5
+        mean = np.zeros((1, t))
+        mean[0, :10] = rng.normal(size=10) * 0.02
+        g = rng.normal(size=(10, 10))
+        scale = 0.05 * np.linalg.norm(states[0, reward_oracle.TIP] + mean[0, reward_oracle.TIP])
+        s_ss = scale**2 * (g @ g.T / 10 + 0.1 * np.eye(10))
+        cov = np.zeros((1, t, t))
+        cov[0, :10, :10] = s_ss
+        cov[0, -1, -1] = 1.0
+        w = np.array([1.0, 0.7])
+        o_mean, o_cov = reward_oracle.exact_reward_prediction(states, actions, mean, cov, w)
+        ds = rng.multivariate_normal(mean[0, :10], s_ss, size=400_000)
+        r = -w[0] * np.linalg.norm(states[0, reward_oracle.TIP] + ds[:, reward_oracle.TIP], axis=1)
+        r -= w[1] * (actions**2).sum()
+        sd_r = r.std()
+        assert o_mean[0, -1] == pytest.approx(r.mean(), abs=0.02 * sd_r)
+        assert o_cov[0, -1, -1] == pytest.approx(r.var(), rel=0.02)
+        mc_cross = ((ds - ds.mean(0)) * (r - r.mean())[:, None]).mean(0)
+        np.testing.assert_allclose(o_cov[0, :10, -1], mc_cross, atol=0.02 * sd_r * scale * 3)
+        np.testing.assert_array_equal(o_cov[0, -1, :10], o_cov[0, :10, -1])
+        # The state block and mean are the model's, untouched.
+        np.testing.assert_array_equal(o_cov[0, :10, :10], s_ss)
+        np.testing.assert_array_equal(o_mean[0, :10], mean[0, :10])

@@ -36,6 +36,10 @@ RMSE of pure model noise. The Gaussian metrics use the marginal over the other o
   along a trajectory, so ``block_null_p95``/``block_null_p`` also permute the reward
   residuals between whole runs of ``SHIFT_NULL_BLOCK`` consecutive points: the null that
   keeps that persistence;
+* ``conditional`` (reported, not a target): the slope of the held-out state residuals on
+  the model's expected state residual given the observed reward residual, point by point
+  (see ``conditional_slope``): 1 when the map HOT-GP conditions with is right in size
+  where the shift, an average over inputs, cannot see a coupling whose sign varies;
 * supplementary (``long``, not a target): the same fits scored on ``N_LONG_TEST`` held-out
   points (the official ones first, then the transitions after them), and the empirical
   shift of each disjoint ``N_TEST``-point piece against the piece's model shift and
@@ -252,6 +256,52 @@ def block_null_means(
     return means
 
 
+def conditional_slope(
+    y: np.ndarray,
+    mean: np.ndarray,
+    cov: np.ndarray,
+    block: int = SHIFT_NULL_BLOCK,
+    draws: int = SHIFT_NULL_DRAWS,
+) -> dict[str, Any]:
+    """Point by point, is the model's reward-to-state map Sigma_sr / Sigma_rr the data's?
+
+    HOT-GP moves the state by ``Sigma_sr / Sigma_rr * (r' - mu_r)``. Given the observed
+    reward residual, the model's expected state residual is ``c_n = Sigma_sr(n) /
+    Sigma_rr(n) * e_r(n)`` (state-RMSE units, like ``z_n``). If that map is right,
+    ``E[z | e_r] = c`` and the least-squares slope of ``z`` on ``c`` (through 0, pooled
+    over points and state dims) is 1; a coupling k times too strong gives 1/k, a coupling
+    the data lack gives 0. Unlike the shift, which averages the coupling over the inputs,
+    this sees a coupling whose sign changes with the input. ``slope_lo``/``slope_hi``: a
+    95% interval from resampling whole runs of ``block`` consecutive points (a trailing
+    partial run is dropped); ``r2_gain``: the share of the state residuals' square that
+    conditioning on the reward residual removes (1 - |z - c|^2 / |z|^2).
+    """
+    resid = y - mean
+    e_s, e_r = resid[:, :-1], resid[:, -1]
+    rmse = np.sqrt((e_s**2).mean(0))
+    rmse = np.where(rmse > 0, rmse, 1.0)
+    z = e_s / rmse
+    c = cov[:, :-1, -1] / cov[:, -1, -1][:, None] * e_r[:, None] / rmse
+    den = float((c * c).sum())
+    out: dict[str, Any] = {
+        "slope": float((c * z).sum() / den) if den > 0 else float("nan"),
+        "r2_gain": float(1.0 - ((z - c) ** 2).sum() / (z**2).sum()),
+        "slope_lo": float("nan"),
+        "slope_hi": float("nan"),
+    }
+    runs = len(z) // block
+    if den > 0 and runs >= 2:
+        cut = runs * block
+        num_r = (c * z)[:cut].reshape(runs, -1).sum(1)
+        den_r = (c * c)[:cut].reshape(runs, -1).sum(1)
+        idx = np.random.default_rng(0).integers(0, runs, size=(draws, runs))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            boot = num_r[idx].sum(1) / den_r[idx].sum(1)
+        lo, hi = np.nanquantile(boot, [0.025, 0.975])
+        out["slope_lo"], out["slope_hi"] = float(lo), float(hi)
+    return out
+
+
 def reward_state_correlations(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:
     """Held-out residual correlation of reward with each state dim vs the model's mean one."""
     resid = y - mean
@@ -286,6 +336,7 @@ def evaluate(y: np.ndarray, pred: Prediction, keep: np.ndarray | None = None) ->
         metrics[f"mcov{round(100 * level)}"] = joint_coverage(y, mean, cov, level)
     metrics["constant_outputs"] = sorted(set(range(pred.mean.shape[1])) - set(keep.tolist()))
     metrics["shift"] = optimistic_shift(y, mean, cov)
+    metrics["conditional"] = conditional_slope(y, mean, cov)
     metrics["reward_state_corr"] = reward_state_correlations(y, mean, cov)
     metrics["extra"] = pred.extra
     return metrics
@@ -322,7 +373,7 @@ def evaluate_long(y: np.ndarray, pred: Prediction) -> dict[str, Any]:
             here @ there / (np.linalg.norm(here) * np.linalg.norm(there))
         )
         pieces.append(piece)
-    return {k: full[k] for k in ("nll", "rmse", "cov50", "cov90", "shift")} | {
+    return {k: full[k] for k in ("nll", "rmse", "cov50", "cov90", "shift", "conditional")} | {
         "n": len(y),
         "pieces": pieces,
     }
@@ -439,14 +490,21 @@ def spread(values: list[float]) -> str:
     return f"{np.median(values):.2f} ({min(values):.2f}–{max(values):.2f})"
 
 
+def conditional_cell(c: dict[str, Any]) -> str:
+    if math.isnan(c["slope"]):
+        return "— (no coupling)"
+    return f"{c['slope']:.2f} [{c['slope_lo']:.2f}, {c['slope_hi']:.2f}], {c['r2_gain']:+.3f}"
+
+
 def markdown(results: dict[str, Any]) -> str:
     lines = [
         (
             "| task | model | NLL/pt | RMSE | cov50 | cov90 | joint cov50/90 | shift ‖m‖/‖e‖ | cos "
             "| median ratio (sig dims) | max\\|corr\\| pred / emp | ‖e‖ (null p95, p; block) "
-            "| centred (null p95, p) | fit s | fit ratio vs GPyTorch |"
+            "| centred (null p95, p) | conditional slope [95%], R² gain | fit s "
+            "| fit ratio vs GPyTorch |"
         ),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, res in results["tasks"].items():
         gp_time = res["models"]["gpytorch"]["fit_seconds"]
@@ -470,6 +528,7 @@ def markdown(results: dict[str, Any]) -> str:
                     f"{sh['block_null_p95']:.3f}, {sh['block_null_p']:.2f})"
                 ),
                 f"{sh['centred_norm']:.3f} ({sh['null_centred_p95']:.3f}, {sh['null_centred_p']:.2f})",
+                conditional_cell(m["conditional"]),
                 f"{m['fit_seconds']:.1f}",
                 "" if math.isnan(ratio) else f"{ratio:.3f}",
             ]
@@ -484,7 +543,11 @@ def markdown(results: dict[str, Any]) -> str:
         "of the same size that ignore the reward (p = share of subsets at least as large); "
         f"block: the same with the reward residuals of whole runs of {SHIFT_NULL_BLOCK} "
         "consecutive points permuted, which keeps the errors' persistence along a trajectory; "
-        "centred: with the mean residual (bias) subtracted first."
+        "centred: with the mean residual (bias) subtracted first. Conditional slope: the "
+        "least-squares slope of the held-out state residuals on the model's expected ones "
+        "given the observed reward residual (Sigma_sr / Sigma_rr * e_r), 1 when the model's "
+        f"reward-to-state map is right point by point (95% interval: runs of {SHIFT_NULL_BLOCK} "
+        "points resampled); R² gain: the share of the state residuals' square it removes."
     )
     lines += [
         "",
@@ -503,11 +566,11 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         (
             "| task | model | NLL/pt | cov50 | cov90 | ‖e‖ (block null p95, p) | ‖m‖ | ratio | cos "
-            "| debiased centred ‖e‖, ratio "
+            "| debiased centred ‖e‖, ratio | conditional slope [95%], R² gain "
             f"| per-{N_TEST} ‖e‖ min–max | per-{N_TEST} ratio min–max | pieces with block p < 0.05 "
             "| piece vs rest: ‖e‖ ratio, cos (median, min–max) |"
         ),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, res in results["tasks"].items():
         for name, m in res.get("long", {}).items():
@@ -525,6 +588,7 @@ def markdown(results: dict[str, Any]) -> str:
                 f"{sh['norm_ratio']:.2f}",
                 f"{sh['cosine']:.2f}",
                 f"{sh['debiased_centred_norm']:.3f}, {sh['norm_ratio_debiased']:.2f}",
+                conditional_cell(m["conditional"]),
                 f"{min(emp):.3f}–{max(emp):.3f}",
                 f"{min(rat):.2f}–{max(rat):.2f}",
                 f"{sum(p['block_null_p'] < 0.05 for p in pc)} of {len(pc)}",
