@@ -234,6 +234,59 @@ fn constant_columns(y: MatRef<'_, f64>) -> Vec<bool> {
         .collect()
 }
 
+/// The outputs the residual GP models: those that are not constant (all of them when
+/// every output is). A constant output's residuals are the NN's junk around a value that
+/// never moves, which the residual normalizer would blow up to unit variance: the GP
+/// would spend a latent and its noise on them and could couple them with the rest.
+fn gp_columns_to_fit(constant: &[bool]) -> Vec<usize> {
+    let varying: Vec<usize> = (0..constant.len()).filter(|&j| !constant[j]).collect();
+    if varying.is_empty() {
+        (0..constant.len()).collect()
+    } else {
+        varying
+    }
+}
+
+/// The outputs a fitted GP with `gp_outputs` outputs stands for, in a model with `t`:
+/// every output (a GP fit on all of them, as snapshots before this rule hold), or
+/// exactly the non-constant ones.
+pub(crate) fn gp_columns(constant: &[bool], gp_outputs: usize, t: usize) -> Result<Vec<usize>, ModelError> {
+    if gp_outputs == t {
+        return Ok((0..t).collect());
+    }
+    let cols = if constant.len() == t {
+        gp_columns_to_fit(constant)
+    } else {
+        Vec::new()
+    };
+    if cols.len() != gp_outputs {
+        return Err(ModelError::Snapshot(format!(
+            "the GP has {gp_outputs} outputs; the model has {t}, of which {} vary",
+            cols.len()
+        )));
+    }
+    Ok(cols)
+}
+
+/// `p` (over the outputs `cols`) placed into a `t`-output prediction; the other outputs
+/// get mean 0 and no (co)variance until [`pin_constant_outputs`] fills them in.
+fn embed(p: Prediction, cols: &[usize], t: usize) -> Prediction {
+    if p.t == t {
+        return p;
+    }
+    let g = p.t;
+    let mut out = Prediction::zeros(p.n, t);
+    for i in 0..p.n {
+        for (a, &ca) in cols.iter().enumerate() {
+            out.mean[i * t + ca] = p.mean[i * g + a];
+            for (b, &cb) in cols.iter().enumerate() {
+                out.cov[i * t * t + ca * t + cb] = p.cov[i * g * g + a * g + b];
+            }
+        }
+    }
+    out
+}
+
 /// Overwrites each constant output `j` of `p`: mean = its training value, variance
 /// `(CONSTANT_OUTPUT_REL_STD · max(1, |value|))²`, covariance with every other output 0.
 /// Without this such an output is a z-score of nothing (its normalizer scale is 1): the
@@ -421,6 +474,8 @@ impl HotGpModel {
         });
         let residual = Normalizer::fit(e.as_ref());
         let en = residual.apply(e.as_ref());
+        let cols = gp_columns_to_fit(&constant_outputs);
+        let en = Mat::<f64>::from_fn(en.nrows(), cols.len(), |i, k| en[(i, cols[k])]);
         let gp_report = self.gp.fit(xs.as_ref(), en.as_ref(), &mut rng)?;
         self.predictor = Some(std::sync::Arc::new(self.gp.predictor()?));
         let seconds_gp = t_gp.elapsed().as_secs_f64();
@@ -504,7 +559,8 @@ impl HotGpModel {
             return Ok(p);
         }
         let predictor = self.predictor.as_ref().ok_or(ModelError::NotFitted)?;
-        let mut p = predictor.predict(x.as_ref());
+        let cols = gp_columns(&norm.constant_outputs, predictor.num_outputs(), t)?;
+        let mut p = embed(predictor.predict(x.as_ref()), &cols, t);
         let (nn, lv) = self.nn.predict(x.as_ref())?;
         let unit = Mat::<f64>::from_fn(lv.nrows(), lv.ncols(), |i, j| {
             residual_unit(norm.scaled_outputs.get(j).copied().unwrap_or(false), lv[(i, j)])
@@ -652,6 +708,56 @@ fn to_raw(p: &mut Prediction, target: &Normalizer, nn: Option<(&Mat<f64>, &Mat<f
                 c[a * t + b] *= scale[a] * scale[b];
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod gp_column_tests {
+    use super::*;
+
+    #[test]
+    fn the_gp_covers_the_varying_outputs_or_all_of_an_old_fit() {
+        let constant = [true, false, false, true, false];
+        assert_eq!(gp_columns_to_fit(&constant), vec![1, 2, 4]);
+        assert_eq!(gp_columns_to_fit(&[true, true]), vec![0, 1], "nothing varies: fit all");
+        assert_eq!(gp_columns(&constant, 3, 5).unwrap(), vec![1, 2, 4]);
+        // A GP fit on every output (snapshots from before): all columns, pins still apply.
+        assert_eq!(gp_columns(&constant, 5, 5).unwrap(), vec![0, 1, 2, 3, 4]);
+        assert!(matches!(gp_columns(&constant, 4, 5), Err(ModelError::Snapshot(_))));
+        assert!(matches!(gp_columns(&[], 3, 5), Err(ModelError::Snapshot(_))));
+    }
+
+    #[test]
+    fn embed_places_each_entry_at_its_output() {
+        let (n, g, t) = (2, 2, 4);
+        let cols = [1, 3];
+        let mut p = Prediction::zeros(n, g);
+        for i in 0..n {
+            for a in 0..g {
+                p.mean[i * g + a] = (10 * i + a) as f64;
+                for b in 0..g {
+                    p.cov[i * g * g + a * g + b] = (100 * i + 10 * a + b) as f64;
+                }
+            }
+        }
+        let e = embed(p.clone(), &cols, t);
+        assert_eq!((e.n, e.t), (n, t));
+        for i in 0..n {
+            for j in 0..t {
+                let a = cols.iter().position(|&c| c == j);
+                let want = a.map_or(0.0, |a| p.mean[i * g + a]);
+                assert_eq!(e.mean[i * t + j], want);
+                for k in 0..t {
+                    let b = cols.iter().position(|&c| c == k);
+                    let want = match (a, b) {
+                        (Some(a), Some(b)) => p.cov[i * g * g + a * g + b],
+                        _ => 0.0,
+                    };
+                    assert_eq!(e.cov[i * t * t + j * t + k], want, "point {i} [{j},{k}]");
+                }
+            }
+        }
+        assert_eq!(embed(p.clone(), &[0, 1], g), p, "same size: unchanged");
     }
 }
 

@@ -103,8 +103,12 @@ impl HotGpModel {
         let mut gp = ResidualGp::new(snap.config.gp.clone());
         gp.params = snap.gp_params;
         gp.adam = snap.gp_adam;
-        let predictor = match &gp.params {
-            Some(_) if snap.norm.is_some() => Some(std::sync::Arc::new(gp.predictor()?)),
+        let predictor = match (&gp.params, &snap.norm) {
+            (Some(_), Some(norm)) => {
+                let p = gp.predictor()?;
+                crate::model::gp_columns(&norm.constant_outputs, p.num_outputs(), snap.dims.output())?;
+                Some(std::sync::Arc::new(p))
+            }
             _ => None,
         };
         Ok(Self {

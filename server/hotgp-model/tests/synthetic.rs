@@ -160,10 +160,13 @@ fn constant_outputs_are_predicted_exactly_and_stay_fixed_in_rollouts() {
     cfg.gp.num_inducing = 20;
     cfg.gp.max_epochs = 20;
     let mut model = HotGpModel::new(dims, cfg).unwrap();
-    model.fit(&train).unwrap();
+    let report = model.fit(&train).unwrap();
     let (s, a) = (test.states.as_ref(), test.actions.as_ref());
     let p = model.predict(s, a, 0).unwrap();
     let (t, d) = (p.t, p.t - 1);
+    // The GP models only the outputs that vary: no latent or noise spent on the others.
+    let gp = report.gp.as_ref().unwrap();
+    assert_eq!(gp.noise_diag.len(), t - 2, "GP outputs");
     for i in 0..p.n {
         let (m, c) = (p.mean_of(i), p.cov_of(i));
         assert_eq!(m[0], 0.0, "Δ of the fixed coordinate");
