@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::lmc::{GpConfig, GpFitReport, GpPredictor, ResidualGp};
 use crate::mean::{
-    split_train_val, EnsembleConfig, EnsembleReport, GaussianEnsemble, GaussianMlp, MlpConfig, MlpReport,
+    stable_split_train_val, EnsembleConfig, EnsembleReport, GaussianEnsemble, GaussianMlp, MlpConfig, MlpReport,
 };
 use crate::normalize::{check_finite, inputs, Normalizer, Transitions};
 use crate::sampling::{draw, hucrl_random_search, Rule};
@@ -418,7 +418,7 @@ impl HotGpModel {
         let constant_outputs = constant_columns(raw_y.as_ref());
         let x = input.apply(raw_x.as_ref());
         let y = target.apply(raw_y.as_ref());
-        let (train, val) = split_train_val(n, self.config.mlp.val_fraction, &mut rng);
+        let (train, val) = stable_split_train_val(n, self.config.mlp.val_fraction, self.config.seed);
         let t_mean = Instant::now();
         if let Some(ens) = self.ensemble.as_mut() {
             let rep = ens.fit(x.as_ref(), y.as_ref(), &train, &val, &mut rng)?;

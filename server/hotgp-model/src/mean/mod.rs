@@ -85,6 +85,42 @@ impl Default for MlpConfig {
     }
 }
 
+/// Splits `0..n` into (train, validation) so that each index keeps its side as `n` grows:
+/// index `i` is held out iff a hash of `(seed, i)`, read as a uniform number in [0, 1),
+/// is below `val_fraction`. Refits warm-start the networks, so a reshuffled split would
+/// put points they trained on into validation: early stopping would then judge them on
+/// their own training data, and the GP, fit to validation residuals, would see
+/// in-sample ones (too small: an overconfident model). The share held out is
+/// `val_fraction` up to binomial noise. Only where fewer than half the expected count
+/// fall below the threshold (a small `n`: under 1% of draws at n = 100, never in
+/// practice past a few hundred) are the lowest-hashed training indices moved over, at
+/// least one; those go back to training as `n` grows.
+pub fn stable_split_train_val(n: usize, val_fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+    let frac = val_fraction.clamp(0.0, 1.0);
+    let u = |i: usize| (splitmix64(seed ^ splitmix64(i as u64)) >> 11) as f64 / (1u64 << 53) as f64;
+    let (mut val, mut train): (Vec<usize>, Vec<usize>) = (0..n).partition(|&i| u(i) < frac);
+    let want = if frac > 0.0 && n >= 2 {
+        (((n as f64) * frac / 2.0).round() as usize).clamp(1, n - 1)
+    } else {
+        0
+    };
+    if val.len() < want {
+        train.sort_by(|&a, &b| u(a).total_cmp(&u(b)));
+        val.extend(train.drain(..want - val.len()));
+        val.sort_unstable();
+        train.sort_unstable();
+    }
+    (train, val)
+}
+
+/// SplitMix64's finalizer: a bijective 64-bit mix.
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 /// Shuffles `0..n` and splits it into (train, validation), the validation part being the
 /// last `round(n · val_fraction)` indices of the permutation (as the reference does).
 pub fn split_train_val(n: usize, val_fraction: f64, rng: &mut ChaCha8Rng) -> (Vec<usize>, Vec<usize>) {
@@ -93,4 +129,49 @@ pub fn split_train_val(n: usize, val_fraction: f64, rng: &mut ChaCha8Rng) -> (Ve
     let n_val = ((n as f64) * val_fraction.clamp(0.0, 1.0)).round() as usize;
     let val = idx.split_off(n - n_val.min(n));
     (idx, val)
+}
+
+#[cfg(test)]
+mod split_tests {
+    use super::*;
+
+    #[test]
+    fn a_stable_split_never_moves_a_training_index_into_validation() {
+        let (frac, seed) = (0.2, 7);
+        let mut prev_train: Vec<usize> = Vec::new();
+        for n in [10usize, 11, 12, 13, 14, 15] {
+            let (train, val) = stable_split_train_val(n, frac, seed);
+            assert!(!val.is_empty() && !train.is_empty() && train.len() + val.len() == n);
+        }
+        for n in [200usize, 201, 1000, 1250, 1500, 5000, 20000] {
+            let (train, val) = stable_split_train_val(n, frac, seed);
+            let mut all: Vec<usize> = train.iter().chain(&val).copied().collect();
+            all.sort_unstable();
+            assert_eq!(all, (0..n).collect::<Vec<_>>(), "a partition of 0..{n}");
+            assert!(!val.is_empty() && !train.is_empty(), "n {n}");
+            // What trained before keeps training (the warm-started networks saw it).
+            let val_set: std::collections::HashSet<_> = val.iter().collect();
+            assert!(prev_train.iter().all(|i| !val_set.contains(i)), "n {n}");
+            if n >= 1000 {
+                let share = val.len() as f64 / n as f64;
+                let se = (frac * (1.0 - frac) / n as f64).sqrt();
+                assert!((share - frac).abs() < 5.0 * se, "n {n}: share {share}");
+            }
+            prev_train = train;
+        }
+        // Past the small-n top-up, validation only grows.
+        let (_, v5) = stable_split_train_val(5000, frac, seed);
+        let (_, v20) = stable_split_train_val(20000, frac, seed);
+        assert!(v5.iter().all(|i| v20.binary_search(i).is_ok()));
+        // Another seed, another split; the same seed, the same one.
+        assert_ne!(
+            stable_split_train_val(1000, frac, 8).1,
+            stable_split_train_val(1000, frac, seed).1
+        );
+        assert_eq!(
+            stable_split_train_val(1000, frac, seed),
+            stable_split_train_val(1000, frac, seed)
+        );
+        assert_eq!(stable_split_train_val(5, 0.0, seed).1, Vec::<usize>::new());
+    }
 }
