@@ -71,9 +71,22 @@ pub enum ResidualScaling {
     /// standard deviation barely tracked the size of the errors (rank correlation
     /// 0.05–0.2, vs ~0.4). Over the β-NLL mean `auto` scales 7 of Reacher-v5's 11
     /// outputs, and `none` instead costs 5.6 nats/pt (−40.9 vs −46.6).
-    #[default]
     Auto,
+    /// Per output, divide by the NN head's standard deviation raised to the power
+    /// $\alpha_j \in [0, $ [`MAX_SCALING_EXPONENT`]$]$ that maximizes the same profile
+    /// log-likelihood, $\max_\alpha -\ln\overline{e_j^2 u_j^{-2\alpha}} - \alpha\,\overline{\ln u_j^2}$
+    /// (concave in α: one Newton solve). `auto` is this restricted to α ∈ {0, 1}; a head
+    /// fit in-sample tends to under-react to where its errors grow (α > 1) or to track
+    /// them only partly (0 < α < 1). Measured (bench/quality, 5 model seeds, same run):
+    /// Reacher-v5's held-out NLL −37.42 vs −36.94 for `auto` and 50% coverage 0.547 vs
+    /// 0.572, better NLL on every seed (fitted α 1.0–2.0 on its varying outputs);
+    /// HalfCheetah-v5 better on every seed too (α 0.65–1.07).
+    #[default]
+    Fitted,
 }
+
+/// Largest exponent [`ResidualScaling::Fitted`] gives the NN head's standard deviation.
+pub const MAX_SCALING_EXPONENT: f64 = 2.0;
 
 /// Everything that configures a model. Unknown keys are rejected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -107,7 +120,7 @@ impl Default for ModelConfig {
             gp: GpConfig::default(),
             ensemble: EnsembleConfig::default(),
             residuals: ResidualSource::HeldOut,
-            residual_scaling: ResidualScaling::Auto,
+            residual_scaling: ResidualScaling::Fitted,
             gp_subsample: 1000,
             auto_scaling_min_gain: 0.1,
             seed: 0,
@@ -163,6 +176,10 @@ pub struct FitReport {
     /// Outputs whose GP residuals were scaled by the NN head's standard deviation.
     #[serde(default)]
     pub scaled_outputs: Vec<bool>,
+    /// Per output, the power of the NN head's standard deviation the residuals were
+    /// divided by (0: unscaled; see [`ResidualScaling`]).
+    #[serde(default)]
+    pub scaling_exponents: Vec<f64>,
     /// Per output, the log-likelihood gain per point that scaling would bring (what
     /// [`ResidualScaling::Auto`] compares with its threshold).
     #[serde(default)]
@@ -209,8 +226,9 @@ pub(crate) struct Normalizers {
     pub target: Normalizer,
     /// Residual shift/scale in NN (normalized-target) units (GP kind).
     pub residual: Normalizer,
-    /// Outputs whose residuals are divided by the NN head's standard deviation.
-    pub scaled_outputs: Vec<bool>,
+    /// Per output, the power of the NN head's standard deviation its residuals are
+    /// divided by (0: not scaled).
+    pub scale_exponents: Vec<f64>,
     /// Outputs whose every training target was the same value (Reacher-v5's target
     /// position never changes within an episode): predicted as that value exactly, with
     /// no covariance with the rest (see [`pin_constant_outputs`]).
@@ -427,7 +445,7 @@ impl HotGpModel {
                 input,
                 target,
                 residual: Normalizer::identity(self.dims.output()),
-                scaled_outputs: vec![false; self.dims.output()],
+                scale_exponents: vec![0.0; self.dims.output()],
                 constant_outputs,
             });
             self.version += 1;
@@ -439,6 +457,7 @@ impl HotGpModel {
                 mean: MeanReport::Ensemble(rep),
                 gp: None,
                 scaled_outputs: vec![false; self.dims.output()],
+                scaling_exponents: vec![0.0; self.dims.output()],
                 scaling_gains: Vec::new(),
                 seconds_mean,
                 seconds_gp: 0.0,
@@ -463,14 +482,14 @@ impl HotGpModel {
         let scaling_gains: Vec<f64> = (0..y.ncols())
             .map(|j| scaling_gain((0..pick.len()).map(|i| (raw_e[(i, j)], nn_lv[(i, j)]))))
             .collect();
-        let scaled_outputs = choose_scaling(
+        let scale_exponents = choose_scaling(
             self.config.residual_scaling,
             raw_e.as_ref(),
             nn_lv.as_ref(),
             self.config.auto_scaling_min_gain,
         );
         let e = Mat::<f64>::from_fn(pick.len(), y.ncols(), |i, j| {
-            raw_e[(i, j)] / residual_unit(scaled_outputs[j], nn_lv[(i, j)])
+            raw_e[(i, j)] / residual_unit(scale_exponents[j], nn_lv[(i, j)])
         });
         let residual = Normalizer::fit(e.as_ref());
         let en = residual.apply(e.as_ref());
@@ -483,7 +502,7 @@ impl HotGpModel {
             input,
             target,
             residual,
-            scaled_outputs,
+            scale_exponents: scale_exponents.clone(),
             constant_outputs,
         });
         self.version += 1;
@@ -494,7 +513,8 @@ impl HotGpModel {
             num_val: val.len(),
             mean: MeanReport::Mlp(nn_report),
             gp: Some(gp_report),
-            scaled_outputs: self.norm.as_ref().map(|n| n.scaled_outputs.clone()).unwrap_or_default(),
+            scaled_outputs: scale_exponents.iter().map(|&a| a > 0.0).collect(),
+            scaling_exponents: scale_exponents,
             scaling_gains,
             seconds_mean,
             seconds_gp,
@@ -563,7 +583,7 @@ impl HotGpModel {
         let mut p = embed(predictor.predict(x.as_ref()), &cols, t);
         let (nn, lv) = self.nn.predict(x.as_ref())?;
         let unit = Mat::<f64>::from_fn(lv.nrows(), lv.ncols(), |i, j| {
-            residual_unit(norm.scaled_outputs.get(j).copied().unwrap_or(false), lv[(i, j)])
+            residual_unit(norm.scale_exponents.get(j).copied().unwrap_or(0.0), lv[(i, j)])
         });
         to_raw(&mut p, &norm.target, Some((&nn, &unit)), &norm.residual);
         pin_constant_outputs(&mut p, &norm.constant_outputs, &norm.target.mean);
@@ -649,23 +669,27 @@ impl HotGpModel {
 
 /// The unit a residual is measured in at an input: the NN head's standard deviation there
 /// (or 1 for an output that is not scaled).
-fn residual_unit(scaled: bool, logvar: f64) -> f64 {
-    if scaled {
-        (0.5 * logvar).exp()
-    } else {
+fn residual_unit(exponent: f64, logvar: f64) -> f64 {
+    if exponent == 0.0 {
         1.0
+    } else {
+        (0.5 * exponent * logvar).exp()
     }
 }
 
-/// Which outputs' residuals `e` (`n × T`, normalized units) are divided by the NN head's
-/// standard deviation (log-variances `lv`), per [`ResidualScaling`].
-fn choose_scaling(scaling: ResidualScaling, e: MatRef<'_, f64>, lv: MatRef<'_, f64>, min_gain: f64) -> Vec<bool> {
+/// The power of the NN head's standard deviation each output's residuals `e` (`n × T`,
+/// normalized units) are divided by, per [`ResidualScaling`] (log-variances `lv`).
+fn choose_scaling(scaling: ResidualScaling, e: MatRef<'_, f64>, lv: MatRef<'_, f64>, min_gain: f64) -> Vec<f64> {
     let (n, t) = (e.nrows(), e.ncols());
+    let pairs = |j: usize| (0..n).map(move |i| (e[(i, j)], lv[(i, j)]));
     match scaling {
-        ResidualScaling::NnStd => vec![true; t],
-        ResidualScaling::None => vec![false; t],
+        ResidualScaling::NnStd => vec![1.0; t],
+        ResidualScaling::None => vec![0.0; t],
         ResidualScaling::Auto => (0..t)
-            .map(|j| scaling_gain((0..n).map(|i| (e[(i, j)], lv[(i, j)]))) > min_gain)
+            .map(|j| if scaling_gain(pairs(j)) > min_gain { 1.0 } else { 0.0 })
+            .collect(),
+        ResidualScaling::Fitted => (0..t)
+            .map(|j| fitted_exponent(&pairs(j).collect::<Vec<_>>(), MAX_SCALING_EXPONENT))
             .collect(),
     }
 }
@@ -686,6 +710,74 @@ fn scaling_gain(pairs: impl Iterator<Item = (f64, f64)>) -> f64 {
         return 0.0;
     }
     0.5 * ((e2 / k).ln() - lv_sum / k - (z2 / k).ln())
+}
+
+/// The exponent α in `[0, max]` maximizing the profile log-likelihood of residuals `e_i`
+/// modelled as `N(0, σ² u_i^{2α})` (`ln u_i² = lv_i`, σ² at its maximum):
+/// $g(α) = -\ln\overline{e^2 e^{-α\,lv}} - α\,\overline{lv}$. With weights
+/// $w_i ∝ e_i^2 e^{-α\,lv_i}$, $g' = E_w[lv] - \overline{lv}$ and $g'' = -\mathrm{Var}_w[lv]
+/// ≤ 0$, so g is concave and safeguarded Newton finds its maximum. 0 when the residuals
+/// are all 0 or the head is constant (nothing to scale by).
+fn fitted_exponent(pairs: &[(f64, f64)], max: f64) -> f64 {
+    // The head's log-variances are soft-clamped, so never non-finite; if they were, no
+    // exponent could be trusted.
+    if pairs.iter().any(|&(e, lv)| !(e.is_finite() && lv.is_finite())) {
+        return 0.0;
+    }
+    let pts: Vec<(f64, f64)> = pairs.iter().copied().filter(|&(e, _)| e != 0.0).collect();
+    let (lv_lo, lv_hi) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+        (lo.min(p.1), hi.max(p.1))
+    });
+    if pts.is_empty() || lv_hi - lv_lo <= 1e-12 * (1.0 + lv_hi.abs()) {
+        return 0.0;
+    }
+    let k = pairs.len() as f64;
+    let lv_mean = pairs.iter().map(|&(_, lv)| lv).sum::<f64>() / k;
+    // g'(α) and g''(α); the weights are shifted by their largest log for stability.
+    let derivs = |a: f64| {
+        let logs: Vec<f64> = pts.iter().map(|&(e, lv)| (e * e).ln() - a * lv).collect();
+        let top = logs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let (mut w, mut m1, mut m2) = (0.0, 0.0, 0.0);
+        for (l, &(_, lv)) in logs.iter().zip(&pts) {
+            let wi = (l - top).exp();
+            w += wi;
+            m1 += wi * lv;
+            m2 += wi * lv * lv;
+        }
+        let mean = m1 / w;
+        (mean - lv_mean, -(m2 / w - mean * mean).max(0.0))
+    };
+    let (mut lo, mut hi) = (0.0, max);
+    let (g0, _) = derivs(lo);
+    if g0 <= 0.0 {
+        return 0.0;
+    }
+    let (gmax, _) = derivs(hi);
+    if gmax >= 0.0 {
+        return max;
+    }
+    // g' falls from positive at 0 to negative at max: Newton inside the bracket, bisection
+    // whenever a step would leave it.
+    let mut a = 0.5 * (lo + hi);
+    for _ in 0..60 {
+        let (g1, g2) = derivs(a);
+        if g1 > 0.0 {
+            lo = a;
+        } else {
+            hi = a;
+        }
+        let newton = if g2 < 0.0 { a - g1 / g2 } else { f64::NAN };
+        let next = if newton > lo && newton < hi {
+            newton
+        } else {
+            0.5 * (lo + hi)
+        };
+        if (next - a).abs() <= 1e-10 * (1.0 + a.abs()) || hi - lo <= 1e-12 {
+            return next;
+        }
+        a = next;
+    }
+    a
 }
 
 /// Map a prediction in normalized residual units to raw target units (see module docs).
@@ -766,16 +858,22 @@ mod scaling_tests {
     use super::*;
     use rand::Rng;
 
+    /// `n` head log-variances, uniform on [−1.5, 1.5], and `n` standard normal draws.
+    fn head_and_noise(seed: u64, n: usize) -> (Vec<f64>, Vec<f64>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let lv = (0..n).map(|_| 3.0 * (rng.random::<f64>() - 0.5)).collect();
+        let z = (0..n)
+            .map(|_| rng.sample::<f64, _>(rand_distr::StandardNormal))
+            .collect();
+        (lv, z)
+    }
+
     /// Residuals whose spread follows `u` gain clearly; a constant `u` gains
     /// exactly 0; unrelated `u` loses (negative gain), so Auto leaves such outputs alone.
     #[test]
     fn scaling_gain_rewards_only_a_variance_head_that_tracks_the_errors() {
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
         let n = 4000;
-        let lv: Vec<f64> = (0..n).map(|_| 3.0 * (rng.random::<f64>() - 0.5)).collect();
-        let z: Vec<f64> = (0..n)
-            .map(|_| rng.sample::<f64, _>(rand_distr::StandardNormal))
-            .collect();
+        let (lv, z) = head_and_noise(5, n);
         let tracked = scaling_gain(z.iter().zip(&lv).map(|(z, l)| (z * (0.5 * l).exp(), *l)));
         let constant = scaling_gain(z.iter().map(|z| (*z, 0.7)));
         let unrelated = scaling_gain(z.iter().zip(&lv).map(|(z, l)| (*z, *l)));
@@ -786,7 +884,57 @@ mod scaling_tests {
         let l = Mat::<f64>::from_fn(n, 2, |i, _| lv[i]);
         assert_eq!(
             choose_scaling(ResidualScaling::Auto, e.as_ref(), l.as_ref(), 0.1),
-            vec![true, false]
+            vec![1.0, 0.0]
         );
+    }
+
+    /// The profile log-likelihood the fitted exponent maximizes, evaluated directly.
+    fn profile(pairs: &[(f64, f64)], a: f64) -> f64 {
+        let k = pairs.len() as f64;
+        let lv_mean = pairs.iter().map(|p| p.1).sum::<f64>() / k;
+        let z2 = pairs.iter().map(|&(e, lv)| e * e * (-a * lv).exp()).sum::<f64>() / k;
+        -z2.ln() - a * lv_mean
+    }
+
+    /// Residuals drawn with spread `u^α` give back α, and the Newton solve lands on the
+    /// maximum of a brute-force grid over `[0, MAX]` (an independent check of the
+    /// derivatives); it stops at the bounds when the data ask for more, or for less.
+    #[test]
+    fn fitted_exponent_recovers_the_power_and_matches_a_grid_search() {
+        let n = 6000;
+        let (lv, z) = head_and_noise(11, n);
+        let draw = |alpha: f64| -> Vec<(f64, f64)> {
+            z.iter()
+                .zip(&lv)
+                .map(|(z, l)| (z * (0.5 * alpha * l).exp(), *l))
+                .collect()
+        };
+        for alpha in [0.4, 1.0, 1.6] {
+            let pairs = draw(alpha);
+            let got = fitted_exponent(&pairs, MAX_SCALING_EXPONENT);
+            assert!((got - alpha).abs() < 0.08, "α {alpha}: fitted {got}");
+            let grid = (0..=20_000)
+                .map(|i| i as f64 * MAX_SCALING_EXPONENT / 20_000.0)
+                .max_by(|a, b| profile(&pairs, *a).total_cmp(&profile(&pairs, *b)))
+                .unwrap_or(0.0);
+            assert!((got - grid).abs() < 2e-4, "α {alpha}: Newton {got}, grid {grid}");
+        }
+        assert_eq!(fitted_exponent(&draw(3.0), MAX_SCALING_EXPONENT), MAX_SCALING_EXPONENT);
+        assert_eq!(fitted_exponent(&draw(-1.0), MAX_SCALING_EXPONENT), 0.0);
+        assert_eq!(fitted_exponent(&[(0.0, 1.0), (0.0, -1.0)], MAX_SCALING_EXPONENT), 0.0);
+        assert_eq!(
+            fitted_exponent(&[(1.0, 1.0), (2.0, f64::NAN)], MAX_SCALING_EXPONENT),
+            0.0
+        );
+        let constant_head: Vec<(f64, f64)> = z.iter().map(|z| (*z, 0.3)).collect();
+        assert_eq!(fitted_exponent(&constant_head, MAX_SCALING_EXPONENT), 0.0);
+        // The gain `auto` thresholds is this profile's rise from α = 0 to α = 1.
+        let pairs = draw(0.7);
+        let rise = 0.5 * (profile(&pairs, 1.0) - profile(&pairs, 0.0));
+        assert!((rise - scaling_gain(pairs.iter().copied())).abs() < 1e-12);
+        let e = Mat::<f64>::from_fn(n, 2, |i, j| if j == 0 { pairs[i].0 } else { z[i] });
+        let l = Mat::<f64>::from_fn(n, 2, |i, _| lv[i]);
+        let exps = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), 0.1);
+        assert!((exps[0] - 0.7).abs() < 0.08 && exps[1] < 0.08, "{exps:?}");
     }
 }

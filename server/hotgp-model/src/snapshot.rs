@@ -1,10 +1,10 @@
 //! Model snapshots: everything needed to resume serving and warm-started fitting.
 //!
-//! # Format (version 4)
+//! # Format (version 5)
 //!
 //! ```text
 //! bytes 0..8    magic  b"HOTGPSNP"
-//! bytes 8..12   format version, u32 little-endian (currently 4)
+//! bytes 8..12   format version, u32 little-endian (currently 5)
 //! bytes 12..    postcard encoding (https://postcard.jamesmunns.com, wire format 1.0)
 //!               of `Snapshot`: dims, config, model version, normalizers, NN weights
 //!               and Adam moments, ensemble members, GP flat parameters (layout in
@@ -19,7 +19,8 @@
 //! GP optimizer settings in `GpConfig` and no evaluation counts in
 //! the GP fit report; postcard is not self-describing, so those fields changed the
 //! layout and version-1 snapshots are rejected (none were deployed). 3 added
-//! `MlpConfig::nll_beta`, 4 the normalizers' `constant_outputs`. An older snapshot is
+//! `MlpConfig::nll_beta`, 4 the normalizers' `constant_outputs`, 5 their per-output
+//! residual scaling exponents (in place of on/off flags). An older snapshot is
 //! rejected with a message saying which field it predates, and `hotgpd` then serves that
 //! model unfitted, with its transitions, until its next fit.
 
@@ -32,7 +33,7 @@ use crate::optim::Adam;
 use crate::ModelError;
 
 const MAGIC: &[u8; 8] = b"HOTGPSNP";
-const FORMAT_VERSION: u32 = 4;
+const FORMAT_VERSION: u32 = 5;
 
 #[derive(Serialize, Deserialize)]
 struct Snapshot {
@@ -80,6 +81,7 @@ impl HotGpModel {
         let predates = match format {
             2 => Some("mlp.nll_beta (format 3)"),
             3 => Some("the constant-output record (format 4)"),
+            4 => Some("the residual scaling exponents (format 5)"),
             _ => None,
         };
         if let Some(what) = predates {

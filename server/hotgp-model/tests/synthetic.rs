@@ -116,10 +116,11 @@ fn fitted_model_is_calibrated_and_couples_reward_to_state_as_the_task_does() {
     corrupt[0] ^= 0xff;
     assert!(HotGpModel::from_bytes(&corrupt).is_err());
     assert!(HotGpModel::from_bytes(&bytes[..bytes.len() - 3]).is_err());
-    // Older formats (2: before `mlp.nll_beta`, 3: before the constant-output record) are
+    // Older formats (2: before `mlp.nll_beta`, 3: before the constant-output record, 4:
+    // before the residual scaling exponents) are
     // refused with a message naming them, rather than decoded positionally into the wrong
     // fields.
-    for format in [2u32, 3] {
+    for format in [2u32, 3, 4] {
         let mut old = bytes.clone();
         old[8..12].copy_from_slice(&format.to_le_bytes());
         match HotGpModel::from_bytes(&old) {
