@@ -79,8 +79,8 @@ pub enum ResidualScaling {
     /// fit in-sample tends to under-react to where its errors grow (α > 1) or to track
     /// them only partly (0 < α < 1). Measured (bench/quality, 5 model seeds, same run):
     /// Reacher-v5's held-out NLL −37.42 vs −36.94 for `auto` and 50% coverage 0.547 vs
-    /// 0.572, better NLL on every seed (fitted α 1.0–2.0 on its varying outputs);
-    /// HalfCheetah-v5 better on every seed too (α 0.65–1.07).
+    /// 0.572, better NLL on every seed (fitted α 0.51–1.97, median 1.27, on its varying
+    /// outputs); HalfCheetah-v5 better on every seed too (α 0.60–1.07, median 0.85).
     #[default]
     Fitted,
 }
