@@ -52,7 +52,7 @@ pub struct MlpConfig {
     pub weight_decay: f64,
     /// Minibatch size (the last partial batch of an epoch is kept).
     pub batch_size: usize,
-    /// Fraction of the data held out for validation by [`split_train_val`].
+    /// Fraction of the data held out for validation by [`stable_split_train_val`].
     pub val_fraction: f64,
     /// Stop after this many consecutive epochs without improvement.
     pub patience: usize,
