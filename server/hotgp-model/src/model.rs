@@ -479,13 +479,12 @@ impl HotGpModel {
         let xs = Mat::<f64>::from_fn(pick.len(), x.ncols(), |i, j| x[(pick[i], j)]);
         let (nn_mean, nn_lv) = self.nn.predict(xs.as_ref())?;
         let raw_e = Mat::<f64>::from_fn(pick.len(), y.ncols(), |i, j| y[(pick[i], j)] - nn_mean[(i, j)]);
-        let scaling_gains: Vec<f64> = (0..y.ncols())
-            .map(|j| scaling_gain((0..pick.len()).map(|i| (raw_e[(i, j)], nn_lv[(i, j)]))))
-            .collect();
+        let scaling_gains = column_gains(raw_e.as_ref(), nn_lv.as_ref());
         let scale_exponents = choose_scaling(
             self.config.residual_scaling,
             raw_e.as_ref(),
             nn_lv.as_ref(),
+            &scaling_gains,
             self.config.auto_scaling_min_gain,
         );
         let e = Mat::<f64>::from_fn(pick.len(), y.ncols(), |i, j| {
@@ -678,20 +677,32 @@ fn residual_unit(exponent: f64, logvar: f64) -> f64 {
 }
 
 /// The power of the NN head's standard deviation each output's residuals `e` (`n × T`,
-/// normalized units) are divided by, per [`ResidualScaling`] (log-variances `lv`).
-fn choose_scaling(scaling: ResidualScaling, e: MatRef<'_, f64>, lv: MatRef<'_, f64>, min_gain: f64) -> Vec<f64> {
+/// normalized units) are divided by, per [`ResidualScaling`] (log-variances `lv`;
+/// `gains`: each output's [`scaling_gain`], which `auto` compares with `min_gain`).
+fn choose_scaling(
+    scaling: ResidualScaling,
+    e: MatRef<'_, f64>,
+    lv: MatRef<'_, f64>,
+    gains: &[f64],
+    min_gain: f64,
+) -> Vec<f64> {
     let (n, t) = (e.nrows(), e.ncols());
     let pairs = |j: usize| (0..n).map(move |i| (e[(i, j)], lv[(i, j)]));
     match scaling {
         ResidualScaling::NnStd => vec![1.0; t],
         ResidualScaling::None => vec![0.0; t],
-        ResidualScaling::Auto => (0..t)
-            .map(|j| if scaling_gain(pairs(j)) > min_gain { 1.0 } else { 0.0 })
-            .collect(),
+        ResidualScaling::Auto => gains.iter().map(|&g| if g > min_gain { 1.0 } else { 0.0 }).collect(),
         ResidualScaling::Fitted => (0..t)
             .map(|j| fitted_exponent(&pairs(j).collect::<Vec<_>>(), MAX_SCALING_EXPONENT))
             .collect(),
     }
+}
+
+/// [`scaling_gain`] of each column of residuals `e` with log-variances `lv`.
+fn column_gains(e: MatRef<'_, f64>, lv: MatRef<'_, f64>) -> Vec<f64> {
+    (0..e.ncols())
+        .map(|j| scaling_gain((0..e.nrows()).map(|i| (e[(i, j)], lv[(i, j)]))))
+        .collect()
 }
 
 /// Gain in mean log-likelihood per point from modelling residuals `e_i` as
@@ -883,7 +894,13 @@ mod scaling_tests {
         let e = Mat::<f64>::from_fn(n, 2, |i, j| if j == 0 { z[i] * (0.5 * lv[i]).exp() } else { z[i] });
         let l = Mat::<f64>::from_fn(n, 2, |i, _| lv[i]);
         assert_eq!(
-            choose_scaling(ResidualScaling::Auto, e.as_ref(), l.as_ref(), 0.1),
+            choose_scaling(
+                ResidualScaling::Auto,
+                e.as_ref(),
+                l.as_ref(),
+                &column_gains(e.as_ref(), l.as_ref()),
+                0.1
+            ),
             vec![1.0, 0.0]
         );
     }
@@ -934,7 +951,7 @@ mod scaling_tests {
         assert!((rise - scaling_gain(pairs.iter().copied())).abs() < 1e-12);
         let e = Mat::<f64>::from_fn(n, 2, |i, j| if j == 0 { pairs[i].0 } else { z[i] });
         let l = Mat::<f64>::from_fn(n, 2, |i, _| lv[i]);
-        let exps = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), 0.1);
+        let exps = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), &[], 0.1);
         assert!((exps[0] - 0.7).abs() < 0.08 && exps[1] < 0.08, "{exps:?}");
     }
 }
