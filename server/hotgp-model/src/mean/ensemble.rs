@@ -306,7 +306,7 @@ impl GaussianEnsemble {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mean::split_train_val;
+    use crate::mean::stable_split_train_val;
     use rand_distr::StandardNormal;
 
     fn data(n: usize, seed: u64) -> (Mat<f64>, Mat<f64>) {
@@ -331,7 +331,7 @@ mod tests {
         };
         let (x, y) = data(600, 1);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
-        let (tr, va) = split_train_val(600, 0.2, &mut rng);
+        let (tr, va) = stable_split_train_val(600, 0.2, 2);
         let mut ens = GaussianEnsemble::new(3, 2, &cfg, 3)?;
         let rep = ens.fit(x.as_ref(), y.as_ref(), &tr, &va, &mut rng)?;
         Ok((ens, x, y, va, rep))

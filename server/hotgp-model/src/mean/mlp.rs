@@ -475,7 +475,7 @@ mod tests {
         let y = Mat::from_fn(400, 2, |i, j| (x[(i, 0)] + j as f64 * x[(i, 1)]).sin());
         let mut net = GaussianMlp::new(3, 2, &cfg, 11)?;
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let (tr, va) = super::super::split_train_val(400, 0.2, &mut rng);
+        let (tr, va) = super::super::stable_split_train_val(400, 0.2, 0);
         net.fit(x.as_ref(), y.as_ref(), &tr, &va, &mut rng)?;
         assert!(net.adam.step > 0);
         let bytes = postcard::to_allocvec(&net.to_params()).map_err(|e| ModelError::Snapshot(e.to_string()))?;

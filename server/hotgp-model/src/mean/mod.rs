@@ -30,8 +30,6 @@ mod train;
 pub use ensemble::{EnsembleConfig, EnsembleParams, EnsembleReport, GaussianEnsemble};
 pub use mlp::{GaussianMlp, MeanLogVar, MlpParams, MlpReport};
 
-use rand::seq::SliceRandom;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 /// Hyper-parameters of a [`GaussianMlp`] and of its training.
@@ -119,16 +117,6 @@ fn splitmix64(x: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
-}
-
-/// Shuffles `0..n` and splits it into (train, validation), the validation part being the
-/// last `round(n · val_fraction)` indices of the permutation (as the reference does).
-pub fn split_train_val(n: usize, val_fraction: f64, rng: &mut ChaCha8Rng) -> (Vec<usize>, Vec<usize>) {
-    let mut idx: Vec<usize> = (0..n).collect();
-    idx.shuffle(rng);
-    let n_val = ((n as f64) * val_fraction.clamp(0.0, 1.0)).round() as usize;
-    let val = idx.split_off(n - n_val.min(n));
-    (idx, val)
 }
 
 #[cfg(test)]

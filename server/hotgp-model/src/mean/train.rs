@@ -286,7 +286,7 @@ impl GaussianMlp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mean::split_train_val;
+    use crate::mean::stable_split_train_val;
     use rand::{Rng, SeedableRng};
     use rand_distr::StandardNormal;
 
@@ -449,7 +449,7 @@ mod tests {
         let cfg = MlpConfig::default();
         let (x, y) = synthetic(2000, 3);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let (tr, va) = split_train_val(2000, cfg.val_fraction, &mut rng);
+        let (tr, va) = stable_split_train_val(2000, cfg.val_fraction, 5);
         let mut net = GaussianMlp::new(3, 2, &cfg, 17)?;
         let rep = net.fit(x.as_ref(), y.as_ref(), &tr, &va, &mut rng)?;
         eprintln!(
@@ -513,7 +513,7 @@ mod tests {
         let (x, y) = synthetic(600, 8);
         let run = |seed: u64| -> Result<(MlpReport, Mat<f64>), ModelError> {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let (tr, va) = split_train_val(600, 0.2, &mut rng);
+            let (tr, va) = stable_split_train_val(600, 0.2, seed);
             let mut net = GaussianMlp::new(3, 2, &cfg, seed)?;
             let rep = net.fit(x.as_ref(), y.as_ref(), &tr, &va, &mut rng)?;
             Ok((rep, net.predict_mean(x.as_ref())?))
