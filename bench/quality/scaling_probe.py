@@ -1,0 +1,146 @@
+"""Diagnostic: the reward's predicted sd and mean under each residual-scaling rule, on a
+training run's own data.
+
+It reads the real transitions from a run's hotgpd database, fits the model with the
+training loop's settings to the first ``--n`` of them once per rule
+(``hotgp-tool fit-predict``), and reports, for the reward output:
+
+- sigma_r quantiles at 2000 of the training states with their own actions and with
+  uniform random actions, next to the NN head's own sd;
+- the held-out calibration (coverage, NLL, RMSE of the mean) on the next 2000 real
+  transitions;
+- the mean optimistic reward ``mu_r + E[z | z > Phi^-1(q_lo)] sigma_r`` that HOT-GP's
+  band would put into SAC's buffer.
+
+  .venv/bin/python bench/quality/scaling_probe.py runs/long20k_s11/hotgpd-data/hotgpd.sqlite3 \
+      --n 13250 --q-lo 0.222 --rules fitted auto none
+
+Found on 2026-12-17: on sparse Reacher the fitted exponent for the 0/1 reward is ~1.8,
+and sigma_r reaches 81 (the NN head's sd is at most 0.3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sqlite3
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import norm
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def load(db: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All real transitions of the database's one model, in push order."""
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    dims = con.execute("select state_dim, action_dim from models").fetchall()
+    if len(dims) != 1:
+        raise SystemExit(f"{db}: expected one model, found {len(dims)}")
+    ds, da = dims[0]
+    parts: list[list[np.ndarray]] = [[], [], [], []]
+    for rows, *blobs in con.execute(
+        "select rows, states, actions, next_states, rewards from batches order by id"
+    ):
+        for k, (blob, width) in enumerate(zip(blobs, (ds, da, ds, 1), strict=True)):
+            parts[k].append(np.frombuffer(blob, "<f8").reshape(rows, width))
+    s, a, s2, r = (np.concatenate(p) for p in parts)
+    return s, a, s2, r[:, 0]
+
+
+def fit_predict(
+    train: tuple[np.ndarray, ...], xs: np.ndarray, xa: np.ndarray, config: dict[str, object]
+) -> dict[str, object]:
+    s, a, s2, r = train
+    request = {
+        "train": {
+            "states": s.tolist(),
+            "actions": a.tolist(),
+            "next_states": s2.tolist(),
+            "rewards": r.tolist(),
+        },
+        "test": {"states": xs.tolist(), "actions": xa.tolist()},
+        "seed": 0,
+        "config": config,
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = Path(tmp) / "in.json", Path(tmp) / "out.json"
+        src.write_text(json.dumps(request))
+        tool = ROOT / "target" / "release" / "hotgp-tool"
+        args = [str(tool), "fit-predict", "--input", str(src), "--output", str(dst)]
+        proc = subprocess.run(args, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise SystemExit(f"fit-predict failed:\n{proc.stderr[-3000:]}")
+        out: dict[str, object] = json.loads(dst.read_text())
+    out["stderr"] = proc.stderr.strip().splitlines()[-1]
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("db", type=Path, help="a run's hotgpd-data/hotgpd.sqlite3")
+    ap.add_argument("--n", type=int, required=True, help="fit on the first N transitions")
+    ap.add_argument("--q-lo", type=float, default=0.2, help="HOT-GP's lower percentile")
+    ap.add_argument("--rules", nargs="+", default=["fitted", "auto", "none"])
+    args = ap.parse_args()
+
+    s, a, s2, r = load(args.db)
+    if not 2 <= args.n <= len(r) - 2000:
+        raise SystemExit(f"--n must leave 2000 later transitions (the database has {len(r)})")
+    rng = np.random.default_rng(0)
+    idx = rng.choice(args.n, 2000, replace=False)
+    fut = np.arange(args.n, args.n + 2000)
+    lo, hi = -np.ones(a.shape[1]), np.ones(a.shape[1])
+    sets = {
+        "own actions": (s[idx], a[idx]),
+        "random actions": (s[idx], rng.uniform(lo, hi, (2000, a.shape[1]))),
+        "next 2000": (s[fut], a[fut]),
+    }
+    xs = np.concatenate([v[0] for v in sets.values()])
+    xa = np.concatenate([v[1] for v in sets.values()])
+    zbar = norm.pdf(norm.ppf(args.q_lo)) / (1 - args.q_lo)
+    train = (s[: args.n], a[: args.n], s2[: args.n], r[: args.n])
+    for rule in args.rules:
+        # The training loop's model settings (hotgp.train.model_config for hot-gp runs).
+        config = {
+            "mlp": {"lr": 1e-3, "weight_decay": 5e-5},
+            "gp": {"max_epochs": 200, "num_inducing": 100},
+            "gp_subsample": 1000,
+            "seed": 0,
+            "residual_scaling": rule,
+        }
+        out = fit_predict(train, xs, xa, config)
+        mean, cov = np.asarray(out["mean"]), np.asarray(out["cov"])
+        head_sd = np.sqrt(np.asarray(out["nn_var"])[:, -1])
+        report = out.get("report")
+        exps = report.get("scaling_exponents") if isinstance(report, dict) else None
+        print(f"== {rule}: {out['stderr']}")
+        if exps is not None:
+            print(f"   exponents (last = reward): {np.round(exps, 2).tolist()}")
+        mu, sd = mean[:, -1], np.sqrt(cov[:, -1, -1])
+        for k, name in enumerate(sets):
+            sl = slice(2000 * k, 2000 * (k + 1))
+            q = np.quantile(sd[sl], [0.5, 0.99])
+            hq = np.quantile(head_sd[sl], [0.5, 0.99])
+            opt = mu[sl] + zbar * sd[sl]
+            print(
+                f"   {name:15s} sigma_r p50 {q[0]:.3g} p99 {q[1]:.3g} max {sd[sl].max():.3g}"
+                f" (NN head p50 {hq[0]:.3g} p99 {hq[1]:.3g}); mean mu_r {mu[sl].mean():.3f},"
+                f" mean optimistic reward {opt.mean():.3f}"
+            )
+        sl = slice(4000, 6000)
+        z = (r[fut] - mu[sl]) / sd[sl]
+        nll = float(np.mean(0.5 * z**2 + np.log(sd[sl]) + 0.5 * np.log(2 * np.pi)))
+        rmse = float(np.sqrt(np.mean((r[fut] - mu[sl]) ** 2)))
+        print(
+            f"   next 2000, reward: cov50 {np.mean(np.abs(z) < norm.ppf(0.75)):.3f}"
+            f" cov90 {np.mean(np.abs(z) < norm.ppf(0.95)):.3f} NLL {nll:.3f} RMSE {rmse:.3f}"
+            f" (real mean {r[fut].mean():.3f})"
+        )
+
+
+if __name__ == "__main__":
+    main()
