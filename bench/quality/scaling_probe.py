@@ -2,8 +2,9 @@
 training run's own data.
 
 It reads the real transitions from a run's hotgpd database, fits the model with the
-training loop's settings to the first ``--n`` of them once per rule
-(``hotgp-tool fit-predict``), and reports, for the reward output:
+training loop's settings to the first ``--n`` of them once per rule (``compare.fit_rust``,
+i.e. ``hotgp-tool fit-predict``; ``--tool`` picks another binary), and reports, for the
+reward output:
 
 - sigma_r quantiles at 2000 of the training states with their own actions and with
   uniform random actions, next to the NN head's own sd;
@@ -22,12 +23,10 @@ and sigma_r reaches 81 (the NN head's sd is at most 0.3).
 from __future__ import annotations
 
 import argparse
-import json
 import sqlite3
-import subprocess
-import tempfile
 from pathlib import Path
 
+import compare
 import numpy as np
 from scipy.stats import norm
 
@@ -51,40 +50,13 @@ def load(db: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return s, a, s2, r[:, 0]
 
 
-def fit_predict(
-    train: tuple[np.ndarray, ...], xs: np.ndarray, xa: np.ndarray, config: dict[str, object]
-) -> dict[str, object]:
-    s, a, s2, r = train
-    request = {
-        "train": {
-            "states": s.tolist(),
-            "actions": a.tolist(),
-            "next_states": s2.tolist(),
-            "rewards": r.tolist(),
-        },
-        "test": {"states": xs.tolist(), "actions": xa.tolist()},
-        "seed": 0,
-        "config": config,
-    }
-    with tempfile.TemporaryDirectory() as tmp:
-        src, dst = Path(tmp) / "in.json", Path(tmp) / "out.json"
-        src.write_text(json.dumps(request))
-        tool = ROOT / "target" / "release" / "hotgp-tool"
-        args = [str(tool), "fit-predict", "--input", str(src), "--output", str(dst)]
-        proc = subprocess.run(args, capture_output=True, text=True, check=False)
-        if proc.returncode != 0:
-            raise SystemExit(f"fit-predict failed:\n{proc.stderr[-3000:]}")
-        out: dict[str, object] = json.loads(dst.read_text())
-    out["stderr"] = proc.stderr.strip().splitlines()[-1]
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("db", type=Path, help="a run's hotgpd-data/hotgpd.sqlite3")
     ap.add_argument("--n", type=int, required=True, help="fit on the first N transitions")
     ap.add_argument("--q-lo", type=float, default=0.2, help="HOT-GP's lower percentile")
     ap.add_argument("--rules", nargs="+", default=["fitted", "auto", "none"])
+    ap.add_argument("--tool", type=Path, default=ROOT / "target" / "release" / "hotgp-tool")
     args = ap.parse_args()
 
     s, a, s2, r = load(args.db)
@@ -99,10 +71,17 @@ def main() -> None:
         "random actions": (s[idx], rng.uniform(lo, hi, (2000, a.shape[1]))),
         "next 2000": (s[fut], a[fut]),
     }
-    xs = np.concatenate([v[0] for v in sets.values()])
-    xa = np.concatenate([v[1] for v in sets.values()])
+    test = {
+        "states": np.concatenate([v[0] for v in sets.values()]),
+        "actions": np.concatenate([v[1] for v in sets.values()]),
+    }
     zbar = norm.pdf(norm.ppf(args.q_lo)) / (1 - args.q_lo)
-    train = (s[: args.n], a[: args.n], s2[: args.n], r[: args.n])
+    train = {
+        "states": s[: args.n],
+        "actions": a[: args.n],
+        "next_states": s2[: args.n],
+        "rewards": r[: args.n],
+    }
     for rule in args.rules:
         # The training loop's model settings (hotgp.train.model_config for hot-gp runs).
         config = {
@@ -112,12 +91,12 @@ def main() -> None:
             "seed": 0,
             "residual_scaling": rule,
         }
-        out = fit_predict(train, xs, xa, config)
-        mean, cov = np.asarray(out["mean"]), np.asarray(out["cov"])
-        head_sd = np.sqrt(np.asarray(out["nn_var"])[:, -1])
-        report = out.get("report")
+        full, head = compare.fit_rust(train, test, seed=0, tool=args.tool, config=config)
+        mean, cov = full.mean, full.cov
+        head_sd = np.sqrt(head.cov[:, -1, -1])
+        report = full.extra.get("report")
         exps = report.get("scaling_exponents") if isinstance(report, dict) else None
-        print(f"== {rule}: {out['stderr']}")
+        print(f"== {rule}: {full.extra['stderr_tail'].strip().splitlines()[-1]}")
         if exps is not None:
             print(f"   exponents (last = reward): {np.round(exps, 2).tolist()}")
         mu, sd = mean[:, -1], np.sqrt(cov[:, -1, -1])
