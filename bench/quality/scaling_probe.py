@@ -16,8 +16,9 @@ reward output:
   .venv/bin/python bench/quality/scaling_probe.py runs/long20k_s11/hotgpd-data/hotgpd.sqlite3 \
       --n 13250 --q-lo 0.222 --rules fitted auto none
 
-Found on 2026-12-17: on sparse Reacher the fitted exponent for the 0/1 reward is ~1.8,
-and sigma_r reaches 81 (the NN head's sd is at most 0.3).
+Found on 2026-12-17: on sparse Reacher the profile-likelihood exponent for the 0/1
+reward was ~1.8, and sigma_r reached 81 (the NN head's sd is at most 0.3). ``fitted`` now
+keeps the exponent near the cross-validated one (0.45 there; sigma_r p99 0.34).
 """
 
 from __future__ import annotations

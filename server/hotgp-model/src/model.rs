@@ -81,12 +81,28 @@ pub enum ResidualScaling {
     /// Reacher-v5's held-out NLL −37.42 vs −36.94 for `auto` and 50% coverage 0.547 vs
     /// 0.572, better NLL on every seed (fitted α 0.51–1.97, median 1.27, on its varying
     /// outputs); HalfCheetah-v5 better on every seed too (α 0.60–1.07, median 0.85).
+    ///
+    /// The profile is that of a Gaussian, and heavy-tailed residuals can pull its optimum
+    /// far from what predicts new residuals, so α is kept within one grid step (0.05) of
+    /// the exponent whose 5-fold cross-validated likelihood of the same residuals is
+    /// highest. On both benchmark tasks the two agree on every output (so α is the
+    /// profile optimum). On a sparse 0/1 reward (a Reacher-v5 training run's first 13250
+    /// transitions, where the head sits at its lower clamp for most points and is sure
+    /// of, but wrong about, a few) the profile gave α = 1.82: the reward's sd at the
+    /// head's upper clamp came out ~220× the errors there (σ_r 81 for a 0/1 reward) and
+    /// its mean was wrecked. Cross-validation gives 0.4.
     #[default]
     Fitted,
 }
 
 /// Largest exponent [`ResidualScaling::Fitted`] gives the NN head's standard deviation.
 pub const MAX_SCALING_EXPONENT: f64 = 2.0;
+
+/// Step of the grid of exponents [`ResidualScaling::Fitted`] cross-validates.
+const EXPONENT_GRID_STEP: f64 = 0.05;
+
+/// Folds of that cross-validation.
+const EXPONENT_CV_FOLDS: usize = 5;
 
 /// Everything that configures a model. Unknown keys are rejected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -693,7 +709,7 @@ fn choose_scaling(
         ResidualScaling::None => vec![0.0; t],
         ResidualScaling::Auto => gains.iter().map(|&g| if g > min_gain { 1.0 } else { 0.0 }).collect(),
         ResidualScaling::Fitted => (0..t)
-            .map(|j| fitted_exponent(&pairs(j).collect::<Vec<_>>(), MAX_SCALING_EXPONENT))
+            .map(|j| scaling_exponent(&pairs(j).collect::<Vec<_>>(), MAX_SCALING_EXPONENT))
             .collect(),
     }
 }
@@ -789,6 +805,67 @@ fn fitted_exponent(pairs: &[(f64, f64)], max: f64) -> f64 {
         a = next;
     }
     a
+}
+
+/// The exponent of [`ResidualScaling::Fitted`] for one output: the profile optimum
+/// ([`fitted_exponent`]) within one grid step of the exponent with the best
+/// cross-validated likelihood ([`cross_validated_exponent`]). Where the Gaussian model
+/// of the residuals holds, the two agree and this is the profile optimum. Where
+/// heavy-tailed residuals pull the profile far from what predicts held-out residuals
+/// best, the cross-validation wins.
+fn scaling_exponent(pairs: &[(f64, f64)], max: f64) -> f64 {
+    let profile = fitted_exponent(pairs, max);
+    match cross_validated_exponent(pairs, max) {
+        Some(cv) => profile.clamp((cv - EXPONENT_GRID_STEP).max(0.0), (cv + EXPONENT_GRID_STEP).min(max)),
+        None => profile,
+    }
+}
+
+/// The exponent on the grid `0, step, …, max` whose held-out likelihood is highest
+/// ([`cv_nll`]); the smallest such on ties. `None` when there are too few points for
+/// the folds or a fold's variance cannot be estimated (nothing to choose by).
+fn cross_validated_exponent(pairs: &[(f64, f64)], max: f64) -> Option<f64> {
+    if pairs.len() < 2 * EXPONENT_CV_FOLDS || pairs.iter().any(|&(e, lv)| !(e.is_finite() && lv.is_finite())) {
+        return None;
+    }
+    let steps = (max / EXPONENT_GRID_STEP).round() as usize;
+    let mut best: Option<(f64, f64)> = None;
+    for k in 0..=steps {
+        let a = (k as f64 * EXPONENT_GRID_STEP).min(max);
+        let nll = cv_nll(pairs, a, EXPONENT_CV_FOLDS)?;
+        if best.is_none_or(|(_, b)| nll < b) {
+            best = Some((a, nll));
+        }
+    }
+    best.map(|(a, _)| a)
+}
+
+/// Mean held-out negative log-likelihood per point, less `½ ln 2π`, of residuals `e_i`
+/// modelled as `N(0, σ² u_i^{2α})` (`ln u_i² = lv_i`), with σ² the maximum-likelihood
+/// value on the other folds. Point `i` is in fold `i mod folds`: the GP's subsample is
+/// already in random order. `None` when some fold's σ² is not positive and finite.
+fn cv_nll(pairs: &[(f64, f64)], alpha: f64, folds: usize) -> Option<f64> {
+    // Weights are taken relative to the mean log-variance, which changes σ² by a constant
+    // factor and the likelihood not at all, so exp cannot overflow for any head.
+    let n = pairs.len();
+    let lv_ref = pairs.iter().map(|p| p.1).sum::<f64>() / n as f64;
+    let (mut w, mut lv, mut count) = (vec![0.0; folds], vec![0.0; folds], vec![0.0; folds]);
+    for (i, &(e, l)) in pairs.iter().enumerate() {
+        let f = i % folds;
+        w[f] += e * e * (-alpha * (l - lv_ref)).exp();
+        lv[f] += l - lv_ref;
+        count[f] += 1.0;
+    }
+    let (w_all, n_all): (f64, f64) = (w.iter().sum(), count.iter().sum());
+    let mut total = 0.0;
+    for f in 0..folds {
+        let s2 = (w_all - w[f]) / (n_all - count[f]);
+        if !(s2 > 0.0 && s2.is_finite()) {
+            return None;
+        }
+        total += 0.5 * (count[f] * s2.ln() + alpha * lv[f] + w[f] / s2);
+    }
+    Some(total / n_all)
 }
 
 /// Map a prediction in normalized residual units to raw target units (see module docs).
@@ -918,6 +995,8 @@ mod scaling_tests {
     /// derivatives); it stops at the bounds when the data ask for more, or for less.
     #[test]
     fn fitted_exponent_recovers_the_power_and_matches_a_grid_search() {
+        // Wider than the model's own bound, so powers above 1 can be recovered too.
+        const MAX: f64 = 2.0;
         let n = 6000;
         let (lv, z) = head_and_noise(11, n);
         let draw = |alpha: f64| -> Vec<(f64, f64)> {
@@ -928,23 +1007,20 @@ mod scaling_tests {
         };
         for alpha in [0.4, 1.0, 1.6] {
             let pairs = draw(alpha);
-            let got = fitted_exponent(&pairs, MAX_SCALING_EXPONENT);
+            let got = fitted_exponent(&pairs, MAX);
             assert!((got - alpha).abs() < 0.08, "α {alpha}: fitted {got}");
             let grid = (0..=20_000)
-                .map(|i| i as f64 * MAX_SCALING_EXPONENT / 20_000.0)
+                .map(|i| i as f64 * MAX / 20_000.0)
                 .max_by(|a, b| profile(&pairs, *a).total_cmp(&profile(&pairs, *b)))
                 .unwrap_or(0.0);
             assert!((got - grid).abs() < 2e-4, "α {alpha}: Newton {got}, grid {grid}");
         }
-        assert_eq!(fitted_exponent(&draw(3.0), MAX_SCALING_EXPONENT), MAX_SCALING_EXPONENT);
-        assert_eq!(fitted_exponent(&draw(-1.0), MAX_SCALING_EXPONENT), 0.0);
-        assert_eq!(fitted_exponent(&[(0.0, 1.0), (0.0, -1.0)], MAX_SCALING_EXPONENT), 0.0);
-        assert_eq!(
-            fitted_exponent(&[(1.0, 1.0), (2.0, f64::NAN)], MAX_SCALING_EXPONENT),
-            0.0
-        );
+        assert_eq!(fitted_exponent(&draw(3.0), MAX), MAX);
+        assert_eq!(fitted_exponent(&draw(-1.0), MAX), 0.0);
+        assert_eq!(fitted_exponent(&[(0.0, 1.0), (0.0, -1.0)], MAX), 0.0);
+        assert_eq!(fitted_exponent(&[(1.0, 1.0), (2.0, f64::NAN)], MAX), 0.0);
         let constant_head: Vec<(f64, f64)> = z.iter().map(|z| (*z, 0.3)).collect();
-        assert_eq!(fitted_exponent(&constant_head, MAX_SCALING_EXPONENT), 0.0);
+        assert_eq!(fitted_exponent(&constant_head, MAX), 0.0);
         // The gain `auto` thresholds is this profile's rise from α = 0 to α = 1.
         let pairs = draw(0.7);
         let rise = 0.5 * (profile(&pairs, 1.0) - profile(&pairs, 0.0));
@@ -953,5 +1029,108 @@ mod scaling_tests {
         let l = Mat::<f64>::from_fn(n, 2, |i, _| lv[i]);
         let exps = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), &[], 0.1);
         assert!((exps[0] - 0.7).abs() < 0.08 && exps[1] < 0.08, "{exps:?}");
+    }
+
+    /// The reward column of a real fit's GP subsample: out-of-fold residuals and the NN
+    /// head's log-variances (normalized units), from the first 13250 transitions of a
+    /// 20000-step sparse-reward Reacher-v5 training run. The head sits at its lower clamp
+    /// for most points and its upper clamp for ~5%, and is sure of, but wrong about, a few
+    /// points in between: heavy-tailed residuals in the head's units.
+    fn sparse_reward_residuals() -> Vec<(f64, f64)> {
+        include_str!("../tests/data/sparse_reward_residuals.txt")
+            .lines()
+            .map(|line| {
+                let v: Vec<f64> = line.split_whitespace().map(|w| w.parse().unwrap()).collect();
+                (v[0], v[1])
+            })
+            .collect()
+    }
+
+    /// The cross-validated likelihood against a direct evaluation: explicit folds, the
+    /// Gaussian log-density with its constant, no shifted weights.
+    #[test]
+    fn cv_nll_matches_a_direct_evaluation() {
+        let (lv, z) = head_and_noise(3, 1003);
+        let pairs: Vec<(f64, f64)> = z.iter().zip(&lv).map(|(z, l)| (z * (0.6 * l).exp(), *l)).collect();
+        for alpha in [0.0, 0.35, 1.0, 2.0] {
+            let mut total = 0.0;
+            for f in 0..5 {
+                let (train, test): (Vec<_>, Vec<_>) = pairs.iter().enumerate().partition(|(i, _)| i % 5 != f);
+                let s2 = train.iter().map(|(_, p)| p.0 * p.0 / (alpha * p.1).exp()).sum::<f64>() / train.len() as f64;
+                for (_, &(e, l)) in &test {
+                    let var = s2 * (alpha * l).exp();
+                    total += 0.5 * (2.0 * std::f64::consts::PI * var).ln() + 0.5 * e * e / var;
+                }
+            }
+            let direct = total / pairs.len() as f64 - 0.5 * (2.0 * std::f64::consts::PI).ln();
+            let got = cv_nll(&pairs, alpha, 5).unwrap();
+            assert!((got - direct).abs() < 1e-10, "α {alpha}: {got} vs {direct}");
+        }
+        assert_eq!(cv_nll(&[(0.0, 1.0); 20], 1.0, 5), None);
+    }
+
+    /// Where residuals really have spread `u^α`, cross-validation agrees with the profile
+    /// optimum, and `fitted` is that optimum exactly.
+    #[test]
+    fn fitted_scaling_is_the_profile_optimum_when_the_model_holds() {
+        let (lv, z) = head_and_noise(13, 1000);
+        for alpha in [0.3, 1.0, 1.6] {
+            let pairs: Vec<(f64, f64)> = z
+                .iter()
+                .zip(&lv)
+                .map(|(z, l)| (z * (0.5 * alpha * l).exp(), *l))
+                .collect();
+            let profile = fitted_exponent(&pairs, MAX_SCALING_EXPONENT);
+            let cv = cross_validated_exponent(&pairs, MAX_SCALING_EXPONENT).unwrap();
+            assert!(
+                (cv - profile).abs() <= EXPONENT_GRID_STEP,
+                "α {alpha}: cv {cv}, profile {profile}"
+            );
+            assert_eq!(scaling_exponent(&pairs, MAX_SCALING_EXPONENT), profile);
+        }
+    }
+
+    /// On the sparse reward the Gaussian profile wants α = 1.82, and the sd at the
+    /// head's upper clamp would be ~220× the errors there, the mean offset (what the
+    /// residual normalizer puts back, before the GP) ~12×. The cross-validated exponent
+    /// keeps both near the errors there, and the sd at the lower clamp, where the head is
+    /// sure of a zero reward, far below the upper clamp's errors (`none` would give
+    /// every point the same sd).
+    #[test]
+    fn fitted_scaling_keeps_a_sparse_rewards_sd_and_mean_near_its_errors() {
+        let pairs = sparse_reward_residuals();
+        assert_eq!(pairs.len(), 1000);
+        let profile = fitted_exponent(&pairs, MAX_SCALING_EXPONENT);
+        assert!(profile > 1.5, "the data no longer show the defect: profile α {profile}");
+        let e = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].0);
+        let l = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].1);
+        let alpha = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), &[], 0.1)[0];
+        let z = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].0 / residual_unit(alpha, pairs[i].1));
+        let norm = Normalizer::fit(z.as_ref());
+        let (lo, hi) = pairs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+            (lo.min(p.1), hi.max(p.1))
+        });
+        let at = |clamp: f64| {
+            let near: Vec<f64> = pairs
+                .iter()
+                .filter(|p| (p.1 - clamp).abs() < 0.05)
+                .map(|p| p.0)
+                .collect();
+            assert!(near.len() >= 30, "{} points at lv {clamp}", near.len());
+            let rms = (near.iter().map(|e| e * e).sum::<f64>() / near.len() as f64).sqrt();
+            let unit = residual_unit(alpha, clamp);
+            (rms, norm.std[0] * unit, (norm.mean[0] * unit).abs())
+        };
+        let (rms_hi, sd_hi, offset_hi) = at(hi);
+        let (_, sd_lo, _) = at(lo);
+        assert!(
+            sd_hi < 3.0 * rms_hi && sd_hi > rms_hi / 3.0,
+            "α {alpha}: sd {sd_hi} vs errors' rms {rms_hi}"
+        );
+        assert!(
+            offset_hi < 0.25 * rms_hi,
+            "α {alpha}: offset {offset_hi} vs errors' rms {rms_hi}"
+        );
+        assert!(sd_lo < 0.1 * rms_hi, "α {alpha}: sd at the lower clamp {sd_lo}");
     }
 }
