@@ -71,6 +71,8 @@ def main() -> None:
         "own actions": (s[idx], a[idx]),
         "random actions": (s[idx], rng.uniform(lo, hi, (2000, a.shape[1]))),
         "next 2000": (s[fut], a[fut]),
+        # A policy that has learned to spin pushes its torques to the bounds.
+        "saturated actions": (s[idx], np.where(rng.uniform(size=(2000, a.shape[1])) < 0.5, lo, hi)),
     }
     test = {
         "states": np.concatenate([v[0] for v in sets.values()]),
@@ -106,9 +108,11 @@ def main() -> None:
             q = np.quantile(sd[sl], [0.5, 0.99])
             hq = np.quantile(head_sd[sl], [0.5, 0.99])
             opt = mu[sl] + zbar * sd[sl]
+            mq = np.quantile(mu[sl], [0.01, 0.99])
             print(
-                f"   {name:15s} sigma_r p50 {q[0]:.3g} p99 {q[1]:.3g} max {sd[sl].max():.3g}"
-                f" (NN head p50 {hq[0]:.3g} p99 {hq[1]:.3g}); mean mu_r {mu[sl].mean():.3f},"
+                f"   {name:17s} sigma_r p50 {q[0]:.3g} p99 {q[1]:.3g} max {sd[sl].max():.3g}"
+                f" (NN head p50 {hq[0]:.3g} p99 {hq[1]:.3g}); mu_r mean {mu[sl].mean():.3f}"
+                f" p1 {mq[0]:.3f} p99 {mq[1]:.3f} (NN head mean {head.mean[sl, -1].mean():.3f});"
                 f" mean optimistic reward {opt.mean():.3f}"
             )
         sl = slice(4000, 6000)

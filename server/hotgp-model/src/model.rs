@@ -73,7 +73,8 @@ pub enum ResidualScaling {
     /// outputs, and `none` instead costs 5.6 nats/pt (−40.9 vs −46.6).
     Auto,
     /// Per output, divide by the NN head's standard deviation raised to the power
-    /// $\alpha_j \in [0, $ [`MAX_SCALING_EXPONENT`]$]$ that maximizes the same profile
+    /// $\alpha_j \in [0, α_{max}]$ ([`ModelConfig::max_scaling_exponent`], default 1; see
+    /// [`MAX_SCALING_EXPONENT`]) that maximizes the same profile
     /// log-likelihood, $\max_\alpha -\ln\overline{e_j^2 u_j^{-2\alpha}} - \alpha\,\overline{\ln u_j^2}$
     /// (concave in α: one Newton solve). `auto` is this restricted to α ∈ {0, 1}; a head
     /// fit in-sample tends to under-react to where its errors grow (α > 1) or to track
@@ -95,8 +96,20 @@ pub enum ResidualScaling {
     Fitted,
 }
 
-/// Largest exponent [`ResidualScaling::Fitted`] gives the NN head's standard deviation.
-pub const MAX_SCALING_EXPONENT: f64 = 2.0;
+/// Default of [`ModelConfig::max_scaling_exponent`], the largest exponent
+/// [`ResidualScaling::Fitted`] gives the NN head's standard deviation.
+///
+/// With α ≤ 1 the residual unit $u^α$ interpolates (geometrically) between no scaling
+/// and the head's own sd. Above 1 the unit spans more than the head does, and the GP,
+/// fit to residuals in that unit, carries its mean and variance from low-unit inputs to
+/// high-unit ones, where the unit multiplies them back: in a sparse-reward training
+/// run's warm refits α ≈ 1.45–1.95 (profile and cross-validation agreeing) gave a 0/1
+/// reward a mean up to 42 and an sd up to 34 (99th percentiles at stored states; the
+/// imagined reward averaged 1.03 and 1.28 per step at two refits). Under this bound the
+/// same refits stay sane. From-scratch fits on dense rewards gain from α up to 2
+/// (Reacher-v5, 5 model seeds: held-out NLL −37.42 vs −37.15 at 1), which
+/// `max_scaling_exponent: 2` restores.
+pub const MAX_SCALING_EXPONENT: f64 = 1.0;
 
 /// Step of the grid of exponents [`ResidualScaling::Fitted`] cross-validates.
 const EXPONENT_GRID_STEP: f64 = 0.05;
@@ -124,6 +137,9 @@ pub struct ModelConfig {
     pub gp_subsample: usize,
     /// Least gain (nats per point) for [`ResidualScaling::Auto`] to scale an output.
     pub auto_scaling_min_gain: f64,
+    /// Largest exponent [`ResidualScaling::Fitted`] may give the NN head's standard
+    /// deviation, in `[0, 4]` (default [`MAX_SCALING_EXPONENT`]).
+    pub max_scaling_exponent: f64,
     /// Seed of every random choice in fitting (splits, init, minibatches).
     pub seed: u64,
 }
@@ -139,6 +155,7 @@ impl Default for ModelConfig {
             residual_scaling: ResidualScaling::Fitted,
             gp_subsample: 1000,
             auto_scaling_min_gain: 0.1,
+            max_scaling_exponent: MAX_SCALING_EXPONENT,
             seed: 0,
         }
     }
@@ -372,6 +389,12 @@ impl HotGpModel {
                 reason: "must be at least 2".into(),
             });
         }
+        if !(0.0..=4.0).contains(&config.max_scaling_exponent) {
+            return Err(ModelError::InvalidParameter {
+                name: "max_scaling_exponent",
+                reason: format!("must be in [0, 4], got {}", config.max_scaling_exponent),
+            });
+        }
         if !config.auto_scaling_min_gain.is_finite() {
             return Err(ModelError::InvalidParameter {
                 name: "auto_scaling_min_gain",
@@ -502,6 +525,7 @@ impl HotGpModel {
             nn_lv.as_ref(),
             &scaling_gains,
             self.config.auto_scaling_min_gain,
+            self.config.max_scaling_exponent,
         );
         let e = Mat::<f64>::from_fn(pick.len(), y.ncols(), |i, j| {
             raw_e[(i, j)] / residual_unit(scale_exponents[j], nn_lv[(i, j)])
@@ -694,13 +718,15 @@ fn residual_unit(exponent: f64, logvar: f64) -> f64 {
 
 /// The power of the NN head's standard deviation each output's residuals `e` (`n × T`,
 /// normalized units) are divided by, per [`ResidualScaling`] (log-variances `lv`;
-/// `gains`: each output's [`scaling_gain`], which `auto` compares with `min_gain`).
+/// `gains`: each output's [`scaling_gain`], which `auto` compares with `min_gain`;
+/// `max`: the largest exponent `fitted` may choose).
 fn choose_scaling(
     scaling: ResidualScaling,
     e: MatRef<'_, f64>,
     lv: MatRef<'_, f64>,
     gains: &[f64],
     min_gain: f64,
+    max: f64,
 ) -> Vec<f64> {
     let (n, t) = (e.nrows(), e.ncols());
     let pairs = |j: usize| (0..n).map(move |i| (e[(i, j)], lv[(i, j)]));
@@ -709,7 +735,7 @@ fn choose_scaling(
         ResidualScaling::None => vec![0.0; t],
         ResidualScaling::Auto => gains.iter().map(|&g| if g > min_gain { 1.0 } else { 0.0 }).collect(),
         ResidualScaling::Fitted => (0..t)
-            .map(|j| scaling_exponent(&pairs(j).collect::<Vec<_>>(), MAX_SCALING_EXPONENT))
+            .map(|j| scaling_exponent(&pairs(j).collect::<Vec<_>>(), max))
             .collect(),
     }
 }
@@ -976,7 +1002,8 @@ mod scaling_tests {
                 e.as_ref(),
                 l.as_ref(),
                 &column_gains(e.as_ref(), l.as_ref()),
-                0.1
+                0.1,
+                MAX_SCALING_EXPONENT
             ),
             vec![1.0, 0.0]
         );
@@ -1027,7 +1054,7 @@ mod scaling_tests {
         assert!((rise - scaling_gain(pairs.iter().copied())).abs() < 1e-12);
         let e = Mat::<f64>::from_fn(n, 2, |i, j| if j == 0 { pairs[i].0 } else { z[i] });
         let l = Mat::<f64>::from_fn(n, 2, |i, _| lv[i]);
-        let exps = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), &[], 0.1);
+        let exps = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), &[], 0.1, MAX);
         assert!((exps[0] - 0.7).abs() < 0.08 && exps[1] < 0.08, "{exps:?}");
     }
 
@@ -1100,37 +1127,67 @@ mod scaling_tests {
     fn fitted_scaling_keeps_a_sparse_rewards_sd_and_mean_near_its_errors() {
         let pairs = sparse_reward_residuals();
         assert_eq!(pairs.len(), 1000);
-        let profile = fitted_exponent(&pairs, MAX_SCALING_EXPONENT);
+        let profile = fitted_exponent(&pairs, 2.0);
         assert!(profile > 1.5, "the data no longer show the defect: profile α {profile}");
         let e = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].0);
         let l = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].1);
-        let alpha = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), &[], 0.1)[0];
-        let z = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].0 / residual_unit(alpha, pairs[i].1));
-        let norm = Normalizer::fit(z.as_ref());
-        let (lo, hi) = pairs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-            (lo.min(p.1), hi.max(p.1))
-        });
-        let at = |clamp: f64| {
-            let near: Vec<f64> = pairs
-                .iter()
-                .filter(|p| (p.1 - clamp).abs() < 0.05)
-                .map(|p| p.0)
-                .collect();
-            assert!(near.len() >= 30, "{} points at lv {clamp}", near.len());
-            let rms = (near.iter().map(|e| e * e).sum::<f64>() / near.len() as f64).sqrt();
-            let unit = residual_unit(alpha, clamp);
-            (rms, norm.std[0] * unit, (norm.mean[0] * unit).abs())
+        for max in [2.0, MAX_SCALING_EXPONENT] {
+            let alpha = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), &[], 0.1, max)[0];
+            let z = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].0 / residual_unit(alpha, pairs[i].1));
+            let norm = Normalizer::fit(z.as_ref());
+            let (lo, hi) = pairs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(p.1), hi.max(p.1))
+            });
+            let at = |clamp: f64| {
+                let near: Vec<f64> = pairs
+                    .iter()
+                    .filter(|p| (p.1 - clamp).abs() < 0.05)
+                    .map(|p| p.0)
+                    .collect();
+                assert!(near.len() >= 30, "{} points at lv {clamp}", near.len());
+                let rms = (near.iter().map(|e| e * e).sum::<f64>() / near.len() as f64).sqrt();
+                let unit = residual_unit(alpha, clamp);
+                (rms, norm.std[0] * unit, (norm.mean[0] * unit).abs())
+            };
+            let (rms_hi, sd_hi, offset_hi) = at(hi);
+            let (_, sd_lo, _) = at(lo);
+            assert!(
+                sd_hi < 3.0 * rms_hi && sd_hi > rms_hi / 3.0,
+                "α {alpha}: sd {sd_hi} vs errors' rms {rms_hi}"
+            );
+            assert!(
+                offset_hi < 0.25 * rms_hi,
+                "α {alpha}: offset {offset_hi} vs errors' rms {rms_hi}"
+            );
+            assert!(sd_lo < 0.1 * rms_hi, "α {alpha}: sd at the lower clamp {sd_lo}");
+        }
+    }
+
+    /// The bound is a config field, checked when the model is made.
+    #[test]
+    fn max_scaling_exponent_is_validated() {
+        let dims = Dims { state: 2, action: 1 };
+        for bad in [-0.1, 4.5, f64::NAN] {
+            let config = ModelConfig {
+                max_scaling_exponent: bad,
+                ..ModelConfig::default()
+            };
+            let err = HotGpModel::new(dims, config).err();
+            assert!(
+                matches!(
+                    err,
+                    Some(ModelError::InvalidParameter {
+                        name: "max_scaling_exponent",
+                        ..
+                    })
+                ),
+                "{bad}: {err:?}"
+            );
+        }
+        let config = ModelConfig {
+            max_scaling_exponent: 2.0,
+            ..ModelConfig::default()
         };
-        let (rms_hi, sd_hi, offset_hi) = at(hi);
-        let (_, sd_lo, _) = at(lo);
-        assert!(
-            sd_hi < 3.0 * rms_hi && sd_hi > rms_hi / 3.0,
-            "α {alpha}: sd {sd_hi} vs errors' rms {rms_hi}"
-        );
-        assert!(
-            offset_hi < 0.25 * rms_hi,
-            "α {alpha}: offset {offset_hi} vs errors' rms {rms_hi}"
-        );
-        assert!(sd_lo < 0.1 * rms_hi, "α {alpha}: sd at the lower clamp {sd_lo}");
+        assert!(HotGpModel::new(dims, config).is_ok());
     }
 }
