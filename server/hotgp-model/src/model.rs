@@ -78,10 +78,12 @@ pub enum ResidualScaling {
     /// log-likelihood, $\max_\alpha -\ln\overline{e_j^2 u_j^{-2\alpha}} - \alpha\,\overline{\ln u_j^2}$
     /// (concave in α: one Newton solve). `auto` is this restricted to α ∈ {0, 1}; a head
     /// fit in-sample tends to under-react to where its errors grow (α > 1) or to track
-    /// them only partly (0 < α < 1). Measured (bench/quality, 5 model seeds, same run):
-    /// Reacher-v5's held-out NLL −37.42 vs −36.94 for `auto` and 50% coverage 0.547 vs
-    /// 0.572, better NLL on every seed (fitted α 0.51–1.97, median 1.27, on its varying
-    /// outputs); HalfCheetah-v5 better on every seed too (α 0.60–1.07, median 0.85).
+    /// them only partly (0 < α < 1). Measured with the bound at 2 (bench/quality, 5
+    /// model seeds, same run): Reacher-v5's held-out NLL −37.42 vs −36.94 for `auto` and
+    /// 50% coverage 0.547 vs 0.572, better NLL on every seed (fitted α 0.51–1.97, median
+    /// 1.27, on its varying outputs); HalfCheetah-v5 better on every seed too (α
+    /// 0.60–1.07, median 0.85). At the default bound of 1: −37.15 and 0.560 on Reacher-v5,
+    /// −11.09 (vs −11.08) on HalfCheetah-v5.
     ///
     /// The profile is that of a Gaussian, and heavy-tailed residuals can pull its optimum
     /// far from what predicts new residuals, so α is kept within one grid step (0.05) of
