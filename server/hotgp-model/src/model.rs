@@ -1063,7 +1063,7 @@ mod scaling_tests {
     /// The reward column of a real fit's GP subsample: out-of-fold residuals and the NN
     /// head's log-variances (normalized units), from the first 13250 transitions of a
     /// 20000-step sparse-reward Reacher-v5 training run. The head sits at its lower clamp
-    /// for most points and its upper clamp for ~5%, and is sure of, but wrong about, a few
+    /// for 63% of the points and its upper clamp for 7%, and is sure of, but wrong about, a few
     /// points in between: heavy-tailed residuals in the head's units.
     fn sparse_reward_residuals() -> Vec<(f64, f64)> {
         include_str!("../tests/data/sparse_reward_residuals.txt")
@@ -1099,7 +1099,7 @@ mod scaling_tests {
     }
 
     /// Where residuals really have spread `u^α`, cross-validation agrees with the profile
-    /// optimum, and `fitted` is that optimum exactly.
+    /// optimum, and `fitted` is that optimum exactly (bound 2, so α > 1 is tested too).
     #[test]
     fn fitted_scaling_is_the_profile_optimum_when_the_model_holds() {
         let (lv, z) = head_and_noise(13, 1000);
@@ -1109,13 +1109,13 @@ mod scaling_tests {
                 .zip(&lv)
                 .map(|(z, l)| (z * (0.5 * alpha * l).exp(), *l))
                 .collect();
-            let profile = fitted_exponent(&pairs, MAX_SCALING_EXPONENT);
-            let cv = cross_validated_exponent(&pairs, MAX_SCALING_EXPONENT).unwrap();
+            let profile = fitted_exponent(&pairs, 2.0);
+            let cv = cross_validated_exponent(&pairs, 2.0).unwrap();
             assert!(
                 (cv - profile).abs() <= EXPONENT_GRID_STEP,
                 "α {alpha}: cv {cv}, profile {profile}"
             );
-            assert_eq!(scaling_exponent(&pairs, MAX_SCALING_EXPONENT), profile);
+            assert_eq!(scaling_exponent(&pairs, 2.0), profile);
         }
     }
 
