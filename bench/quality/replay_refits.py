@@ -1,11 +1,12 @@
 """Diagnostic: replay a training run's refits and score the reward at each version.
 
-It starts its own hotgpd (loopback, free port), pushes a run's real transitions in the
-loop's order (the first 1000, then 250 per refit), warm-refits after each push as the
+It starts its own hotgpd (loopback, free port), creates the model with the run's own
+config (its ``config.json``), pushes the run's real transitions in the loop's order (the
+exploration steps, then ``refit_every`` per refit), warm-refits after each push as the
 training loop does, and at every version predicts the reward at 2000 stored states with
 their own, uniform random and saturated (±1) actions. Printed per version: the reward's
 scaling exponent, the mean optimistic reward ``mu_r + E[z | z > Phi^-1(q_lo)] sigma_r``
-(q_lo on the loop's schedule, 0.1 -> 0.3 over 19000 transitions) and the 99th percentiles
+(q_lo on the run's schedule, ``hotgp.config.q_lo_at``) and the 99th percentiles
 of mu_r and sigma_r. Unlike ``scaling_probe.py``, which fits from scratch, this reproduces
 the warm-started fits a run actually served.
 
@@ -24,18 +25,10 @@ from pathlib import Path
 
 import numpy as np
 from hotgp.client import Client
+from hotgp.config import q_lo_at
 from hotgp.server import Hotgpd
-from scaling_probe import load
+from scaling_probe import load, run_config
 from scipy.stats import norm
-
-# The training loop's model settings (hotgp.train.model_config for hot-gp runs).
-CONFIG = {
-    "kind": "gp",
-    "mlp": {"lr": 1e-3, "weight_decay": 5e-5},
-    "gp": {"max_epochs": 200, "num_inducing": 100},
-    "gp_subsample": 1000,
-    "seed": 0,
-}
 
 
 def main() -> None:
@@ -45,19 +38,22 @@ def main() -> None:
     ap.add_argument("--hotgpd", type=Path, default=None, help="binary (default: target/release)")
     args = ap.parse_args()
     s, a, s2, r = load(args.db)
-    if not 1000 <= args.upto <= len(r):
-        raise SystemExit(f"--upto must be in [1000, {len(r)}]")
+    cfg, config = run_config(args.db)
+    first = cfg.initial_exploration_steps
+    if not first <= args.upto <= len(r):
+        raise SystemExit(f"--upto must be in [{first}, {len(r)}]")
     rng = np.random.default_rng(0)
     lo, hi = -np.ones(a.shape[1]), np.ones(a.shape[1])
     with Hotgpd(args.hotgpd, log="warn") as srv:
         client = Client("replay", endpoint=srv.endpoint, timeout=120)
-        client.create(s.shape[1], a.shape[1], CONFIG)
+        client.create(s.shape[1], a.shape[1], config)
         n = 0
-        for stop in [1000, *range(1250, args.upto + 1, 250)]:
+        stops = range(first, args.upto + 1, cfg.refit_every)
+        for refit, stop in enumerate(stops):
             client.push_transitions(s[n:stop], a[n:stop], s2[n:stop], r[n:stop])
             n = stop
             report = client.fit()
-            q_lo = 0.1 + 0.2 * min(1.0, (n - 1000) / 19000)
+            q_lo = q_lo_at(refit, cfg)
             zbar = norm.pdf(norm.ppf(q_lo)) / (1 - q_lo)
             idx = rng.choice(n, 2000)
             actions = {

@@ -2,7 +2,7 @@
 training run's own data.
 
 It reads the real transitions from a run's hotgpd database, fits the model with the
-training loop's settings to the first ``--n`` of them once per rule (``compare.fit_rust``,
+run's own model settings (its ``config.json``) to the first ``--n`` of them once per rule (``compare.fit_rust``,
 i.e. ``hotgp-tool fit-predict``; ``--tool`` picks another binary), and reports, for the
 reward output:
 
@@ -24,11 +24,15 @@ keeps the exponent near the cross-validated one (0.45 there; sigma_r p99 0.34).
 from __future__ import annotations
 
 import argparse
+import json
 import sqlite3
 from pathlib import Path
+from typing import Any
 
 import compare
 import numpy as np
+from hotgp.config import TrainConfig, resolve
+from hotgp.train import model_config
 from scipy.stats import norm
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -51,6 +55,19 @@ def load(db: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return s, a, s2, r[:, 0]
 
 
+def run_config(db: Path) -> tuple[TrainConfig, dict[str, Any]]:
+    """The run's loop config and the model config its loop sent hotgpd, from the
+    ``config.json`` beside the run's ``hotgpd-data``."""
+    path = db.parent.parent / "config.json"
+    try:
+        saved = json.loads(path.read_text())
+        train = dict(saved["train"])
+        cfg = resolve(train.pop("task"), train.pop("method"), **train)
+    except (OSError, KeyError, ValueError) as err:
+        raise SystemExit(f"{path}: not a training run's config ({err})") from err
+    return cfg, model_config(cfg, saved.get("options", {}).get("model_overrides"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("db", type=Path, help="a run's hotgpd-data/hotgpd.sqlite3")
@@ -61,8 +78,11 @@ def main() -> None:
     args = ap.parse_args()
 
     s, a, s2, r = load(args.db)
-    if not 2 <= args.n <= len(r) - 2000:
-        raise SystemExit(f"--n must leave 2000 later transitions (the database has {len(r)})")
+    if not 2000 <= args.n <= len(r) - 2000:
+        raise SystemExit(
+            f"--n must be at least 2000 (the states scored) and leave 2000 later transitions"
+            f" (the database has {len(r)})"
+        )
     rng = np.random.default_rng(0)
     idx = rng.choice(args.n, 2000, replace=False)
     fut = np.arange(args.n, args.n + 2000)
@@ -85,15 +105,9 @@ def main() -> None:
         "next_states": s2[: args.n],
         "rewards": r[: args.n],
     }
+    _, loop_model = run_config(args.db)
     for rule in args.rules:
-        # The training loop's model settings (hotgp.train.model_config for hot-gp runs).
-        config = {
-            "mlp": {"lr": 1e-3, "weight_decay": 5e-5},
-            "gp": {"max_epochs": 200, "num_inducing": 100},
-            "gp_subsample": 1000,
-            "seed": 0,
-            "residual_scaling": rule,
-        }
+        config = {**loop_model, "residual_scaling": rule}
         full, head = compare.fit_rust(train, test, seed=0, tool=args.tool, config=config)
         mean, cov = full.mean, full.cov
         head_sd = np.sqrt(head.cov[:, -1, -1])
