@@ -16,7 +16,10 @@ reference stops everything during each refit). ``async_model=False`` restores th
 reference's order exactly; the very first refit is always waited for.
 
 Each run directory gets ``config.json`` (the resolved config), ``metrics.csv`` (one row per
-evaluation: returns, losses, timings, model version), ``refits.csv`` (one row per refit),
+evaluation: returns, losses, timings, model version), ``refits.csv`` (one row per refit:
+``requested_at_step`` is the real step whose data it was fit to, ``step`` the later one at
+which its imagined data reached SAC's buffer; ``imagined_reward_mean`` is the reward of
+those rollouts, ``start_reward_mean`` the real reward recorded at their start states),
 TensorBoard events under ``tb/``, and ``learning_curve.png``.
 """
 

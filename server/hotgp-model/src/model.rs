@@ -525,7 +525,6 @@ impl HotGpModel {
             self.config.residual_scaling,
             raw_e.as_ref(),
             nn_lv.as_ref(),
-            &scaling_gains,
             self.config.auto_scaling_min_gain,
             self.config.max_scaling_exponent,
         );
@@ -719,14 +718,13 @@ fn residual_unit(exponent: f64, logvar: f64) -> f64 {
 }
 
 /// The power of the NN head's standard deviation each output's residuals `e` (`n × T`,
-/// normalized units) are divided by, per [`ResidualScaling`] (log-variances `lv`;
-/// `gains`: each output's [`scaling_gain`], which `auto` compares with `min_gain`;
-/// `max`: the largest exponent `fitted` may choose).
+/// normalized units) are divided by, per [`ResidualScaling`] (log-variances `lv`, same
+/// shape; `min_gain`: the least [`scaling_gain`] for `auto` to scale an output; `max`:
+/// the largest exponent `fitted` may choose). One exponent per column of `e`.
 fn choose_scaling(
     scaling: ResidualScaling,
     e: MatRef<'_, f64>,
     lv: MatRef<'_, f64>,
-    gains: &[f64],
     min_gain: f64,
     max: f64,
 ) -> Vec<f64> {
@@ -735,7 +733,9 @@ fn choose_scaling(
     match scaling {
         ResidualScaling::NnStd => vec![1.0; t],
         ResidualScaling::None => vec![0.0; t],
-        ResidualScaling::Auto => gains.iter().map(|&g| if g > min_gain { 1.0 } else { 0.0 }).collect(),
+        ResidualScaling::Auto => (0..t)
+            .map(|j| if scaling_gain(pairs(j)) > min_gain { 1.0 } else { 0.0 })
+            .collect(),
         ResidualScaling::Fitted => (0..t)
             .map(|j| scaling_exponent(&pairs(j).collect::<Vec<_>>(), max))
             .collect(),
@@ -999,14 +999,7 @@ mod scaling_tests {
         let e = Mat::<f64>::from_fn(n, 2, |i, j| if j == 0 { z[i] * (0.5 * lv[i]).exp() } else { z[i] });
         let l = Mat::<f64>::from_fn(n, 2, |i, _| lv[i]);
         assert_eq!(
-            choose_scaling(
-                ResidualScaling::Auto,
-                e.as_ref(),
-                l.as_ref(),
-                &column_gains(e.as_ref(), l.as_ref()),
-                0.1,
-                MAX_SCALING_EXPONENT
-            ),
+            choose_scaling(ResidualScaling::Auto, e.as_ref(), l.as_ref(), 0.1, MAX_SCALING_EXPONENT),
             vec![1.0, 0.0]
         );
     }
@@ -1056,7 +1049,7 @@ mod scaling_tests {
         assert!((rise - scaling_gain(pairs.iter().copied())).abs() < 1e-12);
         let e = Mat::<f64>::from_fn(n, 2, |i, j| if j == 0 { pairs[i].0 } else { z[i] });
         let l = Mat::<f64>::from_fn(n, 2, |i, _| lv[i]);
-        let exps = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), &[], 0.1, MAX);
+        let exps = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), 0.1, MAX);
         assert!((exps[0] - 0.7).abs() < 0.08 && exps[1] < 0.08, "{exps:?}");
     }
 
@@ -1134,7 +1127,7 @@ mod scaling_tests {
         let e = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].0);
         let l = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].1);
         for max in [2.0, MAX_SCALING_EXPONENT] {
-            let alpha = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), &[], 0.1, max)[0];
+            let alpha = choose_scaling(ResidualScaling::Fitted, e.as_ref(), l.as_ref(), 0.1, max)[0];
             let z = Mat::<f64>::from_fn(pairs.len(), 1, |i, _| pairs[i].0 / residual_unit(alpha, pairs[i].1));
             let norm = Normalizer::fit(z.as_ref());
             let (lo, hi) = pairs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
