@@ -733,8 +733,9 @@ fn choose_scaling(
     match scaling {
         ResidualScaling::NnStd => vec![1.0; t],
         ResidualScaling::None => vec![0.0; t],
-        ResidualScaling::Auto => (0..t)
-            .map(|j| if scaling_gain(pairs(j)) > min_gain { 1.0 } else { 0.0 })
+        ResidualScaling::Auto => column_gains(e, lv)
+            .into_iter()
+            .map(|g| if g > min_gain { 1.0 } else { 0.0 })
             .collect(),
         ResidualScaling::Fitted => (0..t)
             .map(|j| scaling_exponent(&pairs(j).collect::<Vec<_>>(), max))
