@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 ModelKind = Literal["gp", "ensemble"]
-Learner = Literal["sac", "ppo"]
+Algorithm = Literal["sac", "ppo"]
+LearnerBackend = Literal["sb3", "sbx"]
 RewardScale = Literal["std_dev", "variance"]
 
 
@@ -131,7 +132,7 @@ class MethodSpec:
     """How a method name turns into a learner, a model kind and a server rule."""
 
     name: str
-    learner: Learner
+    algorithm: Algorithm
     model_kind: ModelKind | None
     """None for model-free methods (no server model)."""
     rule: str | None
@@ -149,7 +150,7 @@ METHODS: dict[str, MethodSpec] = {
     for m in (
         MethodSpec(
             name="hot-gp",
-            learner="sac",
+            algorithm="sac",
             model_kind="gp",
             rule="hot_gp",
             fixed_params={"sample_state": False},
@@ -157,27 +158,27 @@ METHODS: dict[str, MethodSpec] = {
         ),
         MethodSpec(
             name="hot-gp-sample-state",
-            learner="sac",
+            algorithm="sac",
             model_kind="gp",
             rule="hot_gp",
             fixed_params={"sample_state": True},
             uses_q_lo=True,
         ),
-        MethodSpec(name="sample", learner="sac", model_kind="gp", rule="sample"),
-        MethodSpec(name="mean", learner="sac", model_kind="gp", rule="mean"),
-        MethodSpec(name="mbpo", learner="sac", model_kind="ensemble", rule="sample"),
+        MethodSpec(name="sample", algorithm="sac", model_kind="gp", rule="sample"),
+        MethodSpec(name="mean", algorithm="sac", model_kind="gp", rule="mean"),
+        MethodSpec(name="mbpo", algorithm="sac", model_kind="ensemble", rule="sample"),
         MethodSpec(
             name="optimistic-mbpo",
-            learner="sac",
+            algorithm="sac",
             model_kind="ensemble",
             rule="optimistic_independent",
             uses_q_lo=True,
         ),
         # "hucrl" resolves to hucrl_search (the reference's approximation) unless
         # hucrl_mode="eta", which needs the learner to output the hallucination eta.
-        MethodSpec(name="hucrl", learner="sac", model_kind="gp", rule="hucrl_search"),
-        MethodSpec(name="sac", learner="sac", model_kind=None, rule=None, eval_episodes=20),
-        MethodSpec(name="ppo", learner="ppo", model_kind=None, rule=None, eval_episodes=20),
+        MethodSpec(name="hucrl", algorithm="sac", model_kind="gp", rule="hucrl_search"),
+        MethodSpec(name="sac", algorithm="sac", model_kind=None, rule=None, eval_episodes=20),
+        MethodSpec(name="ppo", algorithm="ppo", model_kind=None, rule=None, eval_episodes=20),
     )
 }
 
@@ -256,6 +257,8 @@ class TrainConfig:
     num_elites: int = 5
 
     # ---- learner --------------------------------------------------------------------
+    learner: LearnerBackend = "sb3"
+    """SAC implementation: "sb3" (stable-baselines3, PyTorch) or "sbx" (SBX, JAX)."""
     sac_updates_per_step: int
     """G: gradient steps per real step on imagined data."""
     real_data_ratio: float = 0.0
