@@ -32,12 +32,13 @@ def test_every_task_method_pair_resolves(task: str, method: str) -> None:
     cfg = resolve(task, method)
     assert (cfg.task, cfg.method) == (task, method)
     assert 0.1 <= q_lo_at(0, cfg) <= q_lo_at(10**9, cfg) < 1.0
+    # One evaluation protocol for every method: 20 episodes from the same fixed starts.
+    assert cfg.eval_episodes == 20
     if METHODS[method].rule is None:
-        assert cfg.model_kind is None and cfg.eval_episodes == 20
+        assert cfg.model_kind is None
         with pytest.raises(ValueError, match="model-free"):
             rule_params(cfg, 0)
     else:
-        assert cfg.eval_episodes == 1
         assert isinstance(rule_params(cfg, 0), dict)
 
 
@@ -83,7 +84,7 @@ def test_method_mapping() -> None:
     assert resolve("pusher", "hot-gp").sample_state is False
     assert resolve("pusher", "hot-gp-sample-state").sample_state is True
     assert resolve("pusher", "hucrl", hucrl_mode="eta").rule == "hucrl"
-    assert resolve("pusher", "ppo").eval_episodes == 20
+    assert resolve("pusher", "ppo").eval_episodes == resolve("pusher", "mbpo").eval_episodes == 20
 
 
 def test_rule_params_follow_the_schedule() -> None:

@@ -73,44 +73,50 @@ def test_hot_gp_loop_tiny_budget(tmp_path: Path, hotgpd: Any, private_tmp: Path)
     assert json.loads((run / "config.json").read_text())["train"]["method"] == "hot-gp"
     assert (run / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
-    # One fit after the initial exploration, then one per refit_every real steps.
+    # One fit after the initial exploration, then one per refit_every real steps, but none
+    # at the final step (no update would use its rollouts).
     refits = _rows(run / "refits.csv")
-    versions = [int(r["version"]) for r in refits]
-    assert len(refits) == 1 + cfg.total_steps // cfg.refit_every
+    versions = [int(r["model/version"]) for r in refits]
+    assert len(refits) == cfg.total_steps // cfg.refit_every
     assert versions == sorted(versions) and len(set(versions)) == len(versions)
-    assert result.model_version == versions[-1] == status.version >= 3
+    assert result.model_version == versions[-1] == status.version >= 2
     # Every real transition reached the server.
     assert status.num_transitions == cfg.initial_exploration_steps + cfg.total_steps
     # q_lo follows the schedule, refit by refit.
-    q = [float(r["q_lo"]) for r in refits]
+    q = [float(r["model/q_lo"]) for r in refits]
     assert q[0] == pytest.approx(cfg.q_lo_start)
     assert all(b > a for a, b in itertools.pairwise(q))
     # Each refit's data ends where it was requested; its real reward is the mean over the
     # steps since the previous request (0/1 rewards: a whole number of successes).
-    at = [int(r["requested_at_step"]) for r in refits]
+    at = [int(r["model/requested_at_step"]) for r in refits]
     assert at == [k * cfg.refit_every for k in range(len(refits))]
     windows = [cfg.initial_exploration_steps] + [cfg.refit_every] * (len(refits) - 1)
     for r, n in zip(refits, windows, strict=True):
-        hits = float(r["real_reward_mean"]) * n
+        hits = float(r["model/real_reward_mean"]) * n
         assert 0 <= hits <= n and hits == pytest.approx(round(hits), abs=1e-6), (r, n)
     # The rollouts start from states drawn uniformly from all real data up to the request:
     # their recorded reward is a mean of rollouts_per_refit draws from that buffer.
     seen, total = 0.0, 0
     for r, n in zip(refits, windows, strict=True):
-        seen, total = seen + float(r["real_reward_mean"]) * n, total + n
-        p, got = seen / total, float(r["start_reward_mean"])
+        seen, total = seen + float(r["model/real_reward_mean"]) * n, total + n
+        p, got = seen / total, float(r["model/start_reward_mean"])
         k = cfg.rollouts_per_refit
         assert got * k == pytest.approx(round(got * k), abs=1e-6), r
         assert abs(got - p) <= 5 * np.sqrt(p * (1 - p) / k) + 1e-12, (r, p)
 
     evals = _rows(run / "metrics.csv")
     assert [int(r["step"]) for r in evals] == [0, 100, 200]
-    assert all(np.isfinite(float(r["eval_return"])) for r in evals)
-    assert all(float(r["eval_return_se"]) == 0.0 for r in evals)  # one episode: no spread
-    assert int(evals[-1]["sac_updates"]) > 0
+    assert all(np.isfinite(float(r["eval/return"])) for r in evals)
+    assert all(float(r["eval/return_se"]) == 0.0 for r in evals)  # one episode: no spread
+    assert int(evals[-1]["train/updates"]) > 0
     # Real-data ratio 0: SAC's updates sampled imagined rows only.
     assert result.sac_rows_real == 0
-    assert result.sac_rows_imagined == int(evals[-1]["sac_updates"]) * cfg.sac_batch_size
+    assert result.sac_rows_imagined == int(evals[-1]["train/updates"]) * cfg.sac_batch_size
+    # The run is finished: its summary says so, with the commit; no checkpoint is left.
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["real_steps"] == cfg.total_steps and "commit" in summary
+    assert set(summary["timings_per_step"]) >= {"env", "learner", "fit", "rollout"}
+    assert not (run / "checkpoint").exists()
 
 
 def test_real_data_ratio_mixes_batches(tmp_path: Path, hotgpd: Any) -> None:
@@ -243,7 +249,7 @@ def test_compare_methods_by_seeds(tmp_path: Path, hotgpd: Any) -> None:
     for method in ("mean", "sac"):
         for seed in (0, 1):
             assert (base / method / f"seed{seed}" / "metrics.csv").exists()
-    assert "final return" in proc.stdout
+    assert "return at step 100" in proc.stdout and "2 of 2 seeds" in proc.stdout
 
 
 def test_demo_runs_the_main_job_with_its_own_server(tmp_path: Path) -> None:
@@ -266,6 +272,6 @@ def test_demo_runs_the_main_job_with_its_own_server(tmp_path: Path) -> None:
     assert [int(r["step"]) for r in rows] == [0, 100, 200]
     assert (run / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     # The summary line reads the final return against the untrained policy's.
-    first = float(rows[0]["eval_return"])
+    first = float(rows[0]["eval/return"])
     assert f"return {first:.3f} at step 0" in proc.stdout, proc.stdout
     assert (run / "hotgpd-data" / "hotgpd.sqlite3").stat().st_size > 0

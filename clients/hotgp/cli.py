@@ -129,8 +129,10 @@ def _coerce(raw: str, tp: Any, key: str) -> Any:
 
 
 def _config(
-    task: str, method: str, steps: int | None, seed: int, sets: dict[str, Any]
+    task: str | None, method: str | None, steps: int | None, seed: int, sets: dict[str, Any]
 ) -> TrainConfig:
+    if task is None or method is None:
+        raise CliError("--task and --method are needed (or --resume RUN_DIR)")
     overrides = dict(sets)
     if steps is not None:
         overrides["total_steps"] = steps
@@ -160,41 +162,84 @@ def _server(
         yield server.endpoint, None
 
 
-def _client(cfg: TrainConfig, endpoint: str | None, zenoh_config: str | None) -> Any:
+def _client(cfg: TrainConfig, endpoint: str | None, zenoh_config: str | None, name: str) -> Any:
     if cfg.model_kind is None:
         return nullcontext(None)
     from hotgp.client import DEFAULT_ENDPOINT, Client
 
     return Client(
-        _model_name(cfg),
+        name,
         endpoint=endpoint or DEFAULT_ENDPOINT,
         zenoh_config=zenoh_config,
         timeout=120.0,
     )
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    from hotgp.train import RunOptions, train
+def _resumed_config(run_dir: Path) -> tuple[TrainConfig, dict[str, Any], str | None]:
+    """The config, model overrides and model name recorded in ``run_dir/config.json``."""
+    path = run_dir / "config.json"
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise CliError(f"--resume {run_dir}: no run there ({path} is missing)") from exc
+    train = dict(doc["train"])
+    task, method = train.pop("task"), train.pop("method")
+    try:
+        cfg = resolve(task, method, **train)
+    except ValueError as exc:
+        raise CliError(f"--resume {run_dir}: its config no longer resolves: {exc}") from exc
+    overrides = doc.get("options", {}).get("model_overrides", {})
+    return cfg, overrides, doc.get("model_name")
 
-    cfg = _config(args.task, args.method, args.steps, args.seed, parse_sets(args.set))
-    model_overrides = parse_model_sets(args.model_set)
-    run_dir = Path(
-        args.run_dir
-        or f"runs/{cfg.task}/{cfg.method}/seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    )
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from hotgp.train import CheckpointError, RunOptions, has_checkpoint, train
+
+    resume_dir = args.resume if isinstance(args.resume, str) else None
+    if resume_dir is not None:
+        if args.run_dir and Path(args.run_dir) != Path(resume_dir):
+            raise CliError("--resume RUN_DIR and --run-dir name different directories")
+        run_dir = Path(resume_dir)
+        cfg, model_overrides, recorded_name = _resumed_config(run_dir)
+    else:
+        cfg = _config(args.task, args.method, args.steps, args.seed, parse_sets(args.set))
+        model_overrides = parse_model_sets(args.model_set)
+        run_dir = Path(
+            args.run_dir
+            or f"runs/{cfg.task}/{cfg.method}/seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        )
+        recorded_name = None
+        if args.resume and (run_dir / "config.json").exists():
+            recorded_name = json.loads((run_dir / "config.json").read_text()).get("model_name")
+    if args.resume and (run_dir / "summary.json").exists():
+        print(f"{run_dir}: finished already (summary.json), nothing to resume")
+        return 0
+    resume = bool(args.resume) and has_checkpoint(run_dir)
+    if resume_dir is not None and not (run_dir / "checkpoint").exists():
+        print(f"{run_dir}: no checkpoint yet, starting the run again", file=sys.stderr)
+    name = args.model_name or recorded_name or _model_name(cfg)
+    if re.search(r"[^A-Za-z0-9_.-]", name):
+        raise CliError(f"--model-name {name!r}: use letters, digits, '_', '.' and '-' only")
     opts = RunOptions(
         run_dir=run_dir,
         async_model=not args.sync_model,
         torch_threads=args.torch_threads,
         progress=not args.no_progress,
         model_overrides=model_overrides,
+        checkpoint_every=args.checkpoint_every,
+        delete_model_at_end=args.delete_model_at_end,
     )
     needed = cfg.model_kind is not None
     with (
         _server(args, run_dir, needed) as (endpoint, zconf),
-        _client(cfg, endpoint, zconf) as client,
+        _client(cfg, endpoint, zconf, name) as client,
     ):
-        result = train(cfg, opts, client)
+        if resume:
+            print(f"resuming {run_dir} from its checkpoint", file=sys.stderr)
+        try:
+            result = train(cfg, opts, client, resume=resume)
+        except CheckpointError as exc:
+            raise CliError(f"cannot resume {run_dir}: {exc}") from exc
     print(
         f"{cfg.method} on {cfg.task}, seed {cfg.seed}: return {result.initial_return:.3f} at "
         f"step 0, final {result.final_return:.3f} (best {result.best_return:.3f}, "
@@ -208,6 +253,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     args.task, args.method = DEMO["task"], DEMO["method"]
+    args.resume, args.model_name, args.checkpoint_every = False, None, None
+    args.delete_model_at_end = False
     args.set = [f"{k}={v}" for k, v in DEMO["overrides"].items()] + list(args.set)
     args.steps = None
     args.run_dir = args.run_dir or "runs/demo"
@@ -279,20 +326,29 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 proc.terminate()
             bar.close()
     curves: dict[str, list[list[dict[str, Any]]]] = {}
+    missing: list[str] = []
     for method, seed in jobs:
-        path = base / method / f"seed{seed}" / "metrics.csv"
+        run = base / method / f"seed{seed}"
+        if not (run / "summary.json").exists():
+            missing.append(f"{method} seed {seed}")
+        path = run / "metrics.csv"
         if path.exists():
             with path.open() as f:
                 rows = [
-                    {"step": int(r["step"]), "eval_return": float(r["eval_return"])}
+                    {"step": int(r["step"]), "eval/return": float(r["eval/return"])}
                     for r in csv.DictReader(f)
                 ]
             curves.setdefault(method, []).append(rows)
     summary = plot_compare(curves, base / "learning_curves.png", f"{args.task}: methods × seeds")
-    (base / "summary.json").write_text(json.dumps(summary, indent=2))
+    (base / "summary.json").write_text(json.dumps({**summary, "unfinished": missing}, indent=2))
     for method, s in summary.items():
-        print(f"{method:22s} final return {s['final_mean']:.3f} ± {s['final_ci95']:.3f} (95% CI)")
+        print(
+            f"{method:22s} return at step {s['final_step']}: {s['final_mean']:.3f} ± "
+            f"{s['final_ci95']:.3f} (95% CI, {s['final_seeds']} of {s['seeds']} seeds)"
+        )
     print(f"plot: {base / 'learning_curves.png'}")
+    if missing:
+        print("unfinished runs: " + ", ".join(missing), file=sys.stderr)
     if failed:
         print("failed runs: " + ", ".join(failed) + f" (logs in {base})", file=sys.stderr)
         return 1
@@ -329,8 +385,34 @@ def build_parser() -> argparse.ArgumentParser:
     methods_help = ", ".join(sorted(METHODS))
 
     p = sub.add_parser("train", help="train one method on one task")
-    p.add_argument("--task", required=True, help=tasks_help)
-    p.add_argument("--method", required=True, help=methods_help)
+    p.add_argument("--task", help=tasks_help)
+    p.add_argument("--method", help=methods_help)
+    p.add_argument(
+        "--resume",
+        nargs="?",
+        const=True,
+        default=False,
+        metavar="RUN_DIR",
+        help="continue RUN_DIR's run from its checkpoint (config from its config.json); "
+        "without a value: resume --run-dir if it holds a checkpoint, exit 0 if it finished, "
+        "else start it",
+    )
+    p.add_argument(
+        "--model-name",
+        help="the server model's name (default: task.method.seed.random; a resumed run "
+        "reuses its recorded name)",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        help="real steps between checkpoints of model-free runs (model-based runs "
+        "checkpoint at every refit); 0 turns checkpoints off",
+    )
+    p.add_argument(
+        "--delete-model-at-end",
+        action="store_true",
+        help="delete the server's model when the run finished",
+    )
     p.add_argument("--steps", type=int, help="real steps after the initial exploration")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(

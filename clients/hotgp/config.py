@@ -141,8 +141,6 @@ class MethodSpec:
     """Rule parameters that define the method (e.g. ``sample_state``)."""
     uses_q_lo: bool = False
     """Whether the rule takes the q_lo/q_hi percentile band (and so the schedule)."""
-    eval_episodes: int = 1
-    """Reference: 1 evaluation episode for MBPO-family runs, 20 for model-free SAC."""
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -177,8 +175,8 @@ METHODS: dict[str, MethodSpec] = {
         # "hucrl" resolves to hucrl_search (the reference's approximation) unless
         # hucrl_mode="eta", which needs the learner to output the hallucination eta.
         MethodSpec(name="hucrl", algorithm="sac", model_kind="gp", rule="hucrl_search"),
-        MethodSpec(name="sac", algorithm="sac", model_kind=None, rule=None, eval_episodes=20),
-        MethodSpec(name="ppo", algorithm="ppo", model_kind=None, rule=None, eval_episodes=20),
+        MethodSpec(name="sac", algorithm="sac", model_kind=None, rule=None),
+        MethodSpec(name="ppo", algorithm="ppo", model_kind=None, rule=None),
     )
 }
 
@@ -277,8 +275,10 @@ class TrainConfig:
     # ---- evaluation -----------------------------------------------------------------
     eval_interval_steps: int | None = None
     """Real steps between deterministic evaluations; None = 20 iterations (reference)."""
-    eval_episodes: int = 1
-    """Set from the method (1 for MBPO-family, 20 for model-free), overridable."""
+    eval_episodes: int = 20
+    """Deterministic episodes per evaluation, from the same fixed start states for every
+    method and seed (``hotgp.train.EVAL_SEED_BASE``). The reference used 1 for its
+    MBPO-family runs and 20 for SAC, which puts methods on different footings."""
 
     @property
     def nominal_refits(self) -> float:
@@ -330,7 +330,6 @@ def resolve(task: str, method: str, **overrides: Any) -> TrainConfig:
     values.update(
         model_kind=spec.model_kind,
         rule=spec.rule,
-        eval_episodes=spec.eval_episodes,
         **{k: v for k, v in spec.fixed_params.items()},
     )
     values.update(_TASK_METHOD_OVERRIDES.get((task, method), {}))

@@ -39,8 +39,8 @@ def plot_run(
     ax = axes[0]
     if rows:
         steps = [int(r["step"]) for r in rows]
-        ret = np.array([float(r["eval_return"]) for r in rows])
-        se = np.array([float(r.get("eval_return_se", 0.0)) for r in rows])
+        ret = np.array([float(r["eval/return"]) for r in rows])
+        se = np.array([float(r.get("eval/return_se", 0.0)) for r in rows])
         ax.errorbar(steps, ret, yerr=se, marker="o", lw=1.5, capsize=3, label="evaluation")
         ax.axhline(ret[0], color="grey", ls="--", lw=1, label="untrained policy (step 0)")
         ax.legend(fontsize=8)
@@ -50,24 +50,24 @@ def plot_run(
     if model_based:
         ax2 = axes[1]
         # Each refit's data ends at the step it was requested at; its rollouts start there.
-        at = [int(r.get("requested_at_step", r["step"])) for r in refit_rows]
+        at = [int(r.get("model/requested_at_step", r["step"])) for r in refit_rows]
         ax2.plot(
             at,
-            [float(r["imagined_reward_mean"]) for r in refit_rows],
+            [float(r["model/imagined_reward_mean"]) for r in refit_rows],
             marker=".",
             label="imagined (each refit's optimistic rollouts)",
         )
         # A refit's real reward is over the steps since the previous one: plot it at their
         # middle (the first refit's are the initial exploration, shown at step 0).
         mids = [(prev + s) / 2 for prev, s in zip([0, *at[:-1]], at, strict=True)]
-        real = [float(r["real_reward_mean"]) for r in refit_rows]
+        real = [float(r["model/real_reward_mean"]) for r in refit_rows]
         ax2.plot(mids, real, marker=".", label="real (the policy's latest steps)")
         # The rollouts start from states drawn from all real data, so the like-for-like
-        # real figure is the reward recorded there (older runs' logs lack the column).
-        if all("start_reward_mean" in r for r in refit_rows):
+        # real figure is the reward recorded there.
+        if all("model/start_reward_mean" in r for r in refit_rows):
             ax2.plot(
                 at,
-                [float(r["start_reward_mean"]) for r in refit_rows],
+                [float(r["model/start_reward_mean"]) for r in refit_rows],
                 marker=".",
                 label="real, at the rollouts' start states (all real data)",
             )
@@ -92,29 +92,47 @@ def mean_ci(curves: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.nda
 
 def plot_compare(
     curves: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], path: Path, title: str
-) -> dict[str, dict[str, float]]:
-    """One line per method: mean over seeds with a 95% band; returns final mean ± CI.
+) -> dict[str, dict[str, Any]]:
+    """One line per method: mean over seeds with a 95% band; returns the final figures.
 
-    ``curves[method]`` holds each seed's evaluation rows. Seeds are aligned on the steps
-    they all share (runs of one comparison evaluate on the same schedule).
+    ``curves[method]`` holds each seed's evaluation rows (``step``, ``eval/return``). Each
+    method's curve runs to the last step any of its seeds reached: where fewer seeds have a
+    point the line is dashed, and the summary says how many seeds each figure holds.
     """
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    summary: dict[str, dict[str, float]] = {}
+    summary: dict[str, dict[str, Any]] = {}
     for method, runs in sorted(curves.items()):
         runs = [r for r in runs if r]
         if not runs:
             continue
-        common = sorted(set.intersection(*({row["step"] for row in run} for run in runs)))
-        grid = np.array(
-            [[{row["step"]: row["eval_return"] for row in run}[s] for s in common] for run in runs]
+        by_seed = [{int(row["step"]): float(row["eval/return"]) for row in run} for run in runs]
+        steps = sorted(set().union(*by_seed))
+        mean, half, n = [], [], []
+        for s in steps:
+            vals = np.array([[r[s]] for r in by_seed if s in r])
+            m, h = mean_ci(vals)
+            mean.append(float(m[0]))
+            half.append(float(h[0]))
+            n.append(len(vals))
+        mean_a, half_a, n_a = np.array(mean), np.array(half), np.array(n)
+        full = n_a == len(runs)
+        (line,) = ax.plot(
+            np.array(steps)[full], mean_a[full], lw=1.8, label=f"{method} (n={len(runs)})"
         )
-        mean, half = mean_ci(grid)
-        ax.plot(common, mean, lw=1.8, label=f"{method} (n={len(runs)})")
-        ax.fill_between(common, mean - half, mean + half, alpha=0.2)
-        summary[method] = {"final_mean": float(mean[-1]), "final_ci95": float(half[-1])}
+        ax.fill_between(steps, mean_a - half_a, mean_a + half_a, alpha=0.2, color=line.get_color())
+        if not full.all():  # the steps only some seeds reached
+            first = int(np.argmin(full)) - 1 if full.any() else 0
+            ax.plot(steps[max(first, 0) :], mean[max(first, 0) :], ls="--", color=line.get_color())
+        summary[method] = {
+            "final_step": steps[-1],
+            "final_mean": mean[-1],
+            "final_ci95": half[-1],
+            "final_seeds": n[-1],
+            "seeds": len(runs),
+        }
     ax.set_xlabel("real environment steps")
     ax.set_ylabel("evaluation return (mean, 95% CI over seeds)")
-    ax.set_title(title)
+    ax.set_title(title + " (dashed: not every seed got there)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

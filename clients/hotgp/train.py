@@ -1,39 +1,58 @@
 """The MBPO-style training loop against a served model, and the model-free baselines.
 
-One run = one task, one method, one seed, one run directory. Model-based methods keep the
-model in hotgpd: every ``refit_every`` real steps the loop pushes the new transitions,
-asks for a refit, draws ``rollouts_per_refit`` start states uniformly from the real data,
-rolls them ``horizon`` steps through ``<model>/rollout`` with the policy's stochastic
-actions, and trains SB3 SAC with ``sac_updates_per_step`` gradient steps per real step on
-those imagined transitions (plus a ``real_data_ratio`` share of real ones). Model-free
-``sac`` runs the same loop on real data only; ``ppo`` is SB3's own ``learn``. Every method
-is evaluated the same way: deterministic episodes on a separate environment.
+One run = one task, one method, one seed, one run directory. :class:`Trainer` is the loop,
+one method per phase, in the order SB3's and CleanRL's off-policy loops use:
 
-Departure from the reference (a knob, on by default): the refit and its rollouts run in a
-background thread while SAC keeps training on the previous model's imagined data, so the
-model costs wall time only when it is slower than ``refit_every`` real steps of SAC (the
-reference stops everything during each refit). ``async_model=False`` restores the
-reference's order exactly; the very first refit is always waited for.
+* :meth:`Trainer.collect` steps the real environment (the env is reset at every iteration
+  start, as in the reference);
+* :meth:`Trainer.refit` pushes the real steps the server has not acknowledged, asks for a
+  refit and rolls ``rollouts_per_refit`` start states ``horizon`` steps through
+  ``<model>/rollout`` with the policy's stochastic actions (in a background thread while the
+  learner keeps training on the previous model's data, unless ``async_model=False``);
+* :meth:`Trainer.absorb` moves a finished refit's imagined transitions into the learner's
+  buffer;
+* :meth:`Trainer.update` runs ``sac_updates_per_step`` gradient steps of the learner
+  (SB3 or SBX SAC, :mod:`hotgp.learners`);
+* :meth:`Trainer.evaluate` runs deterministic episodes from the fixed start states of
+  :func:`evaluate` (the same for every method and seed);
+* :meth:`Trainer.checkpoint` writes everything a resumed run needs, atomically.
 
-Each run directory gets ``config.json`` (the resolved config), ``metrics.csv`` (one row per
-evaluation: returns, losses, timings, model version), ``refits.csv`` (one row per refit:
-``requested_at_step`` is the real step whose data it was fit to, ``step`` the later one at
-which its imagined data reached SAC's buffer; ``imagined_reward_mean`` is the reward of
-those rollouts, ``start_reward_mean`` the real reward recorded at their start states),
-TensorBoard events under ``tb/``, and ``learning_curve.png``.
+Model-free ``sac`` runs the same loop on real data only; ``ppo`` is SB3's own ``learn``.
+
+Checkpoints. A model-based run checkpoints at every refit, just before it pushes the new
+real steps: the server never holds data the checkpoint lacks, so a resumed run pushes
+only what the server has not acknowledged and its model versions continue where they
+would have. Model-free runs checkpoint every ``checkpoint_every`` steps. A resumed run
+starts a fresh episode where the checkpoint was taken (the cut is like the reference's
+iteration-start reset); everything else (learner, buffers, RNG states, counters,
+evaluation history) continues as it was.
+
+Each run directory gets ``config.json`` (the resolved config, the run options and the
+commit it ran at), ``metrics.csv`` (one row per evaluation), ``refits.csv`` (one row per
+refit), TensorBoard events under ``tb/``, ``learning_curve.png``, a ``checkpoint/`` while
+it runs and ``summary.json`` when it finished. Metric names are namespaced:
+
+* ``eval/return``, ``eval/return_se``, ``eval/success``: deterministic evaluation;
+* ``train/updates``, ``train/critic_loss``, ``train/actor_loss``, ``train/ent_coef``;
+* ``model/version``, ``model/refits``, ``model/q_lo`` in metrics.csv; in refits.csv
+  ``model/requested_at_step`` (the real step whose data the refit was fit to; ``step`` is
+  the later one at which its imagined data reached the learner), ``model/num_transitions``,
+  ``model/imagined`` (rows), ``model/imagined_reward_mean`` (reward of those rollouts),
+  ``model/real_reward_mean`` (of the real steps pushed with it), ``model/start_reward_mean``
+  (real reward recorded at the rollouts' start states) and the ``time/…`` of the refit;
+* ``time/wall`` and ``time/<phase>``: cumulative wall seconds of each phase.
 """
 
 from __future__ import annotations
 
-import copy
-import csv
 import json
-import math
+import pickle
+import shutil
 import time
-from collections.abc import Callable, Iterator, Mapping
+import warnings
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -41,19 +60,30 @@ import gymnasium as gym
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from stable_baselines3 import PPO, SAC
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3 import PPO
 from stable_baselines3.common.logger import Logger as Sb3Logger
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from hotgp import tasks
+from hotgp.buffers import ImaginedBuffer, MixedBuffer, RealData
 from hotgp.config import TrainConfig, rollout_requests_per_refit, rule_params
+from hotgp.errors import HotGpError
+from hotgp.learners import Learner, make_learner
+from hotgp.runlog import RunLog, Timings, atomic_pickle, provenance, timed
 
 Array = NDArray[np.float64]
+
+EVAL_SEED_BASE = 1_000_003
+"""Evaluation episode ``ep`` resets with ``EVAL_SEED_BASE + ep`` in every run, so every
+method and seed is scored on the same fixed set of start states (targets, on Reacher)."""
+
+CHECKPOINT_FORMAT = 1
+"""Bumped when the checkpoint's contents change; older checkpoints are refused."""
 
 
 class ModelClient(Protocol):
     """What the loop needs of :class:`hotgp.Client` (a fake can stand in for tests)."""
+
+    model: str
 
     def create(
         self, state_dim: int, action_dim: int, config: dict[str, Any] | None = None
@@ -63,6 +93,7 @@ class ModelClient(Protocol):
     ) -> Any: ...
     def fit(self, from_scratch: bool = False, timeout: float | None = None) -> Any: ...
     def rollout(self, states: Array, actions: Array, rule: str | None = None, **kw: Any) -> Any: ...
+    def status(self) -> Any: ...
 
 
 # ---- run options that are not part of the experiment's config -------------------------
@@ -74,14 +105,22 @@ class RunOptions:
 
     run_dir: Path
     async_model: bool = True
-    """Refit and roll out in the background while SAC trains on the previous model."""
+    """Refit and roll out in the background while the learner trains on the previous model."""
     torch_threads: int = 1
-    """Torch threads for SAC (the server uses the other cores)."""
+    """Torch threads for SB3 SAC (the server uses the other cores)."""
     progress: bool = True
     """Show a progress bar with ETA and the last evaluation return."""
     tensorboard: bool = True
     model_overrides: dict[str, Any] = field(default_factory=dict)
     """Merged into the server's ModelConfig JSON (e.g. ``{"mlp": {"hidden": 64}}``)."""
+    checkpoint_every: int | None = None
+    """Real steps between checkpoints of a model-free run (default: ``refit_every``);
+    model-based runs checkpoint at every refit. 0 turns checkpoints off."""
+    delete_model_at_end: bool = False
+    """Delete the server's model when the run finished (off: finished runs stay
+    inspectable on the server)."""
+    server_build: str | None = None
+    """What the run's hotgpd was (recorded in ``config.json``), where the caller knows."""
 
 
 def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
@@ -98,11 +137,17 @@ def model_config(cfg: TrainConfig, overrides: Mapping[str, Any] | None = None) -
 
 
 def _model_config(cfg: TrainConfig) -> dict[str, Any]:
-    mlp = {"lr": cfg.model_lr, "weight_decay": cfg.model_weight_decay}
+    mlp: dict[str, Any] = {"lr": cfg.model_lr, "weight_decay": cfg.model_weight_decay}
     if cfg.model_kind == "ensemble":
+        # MBPO's ensemble is trained with the plain Gaussian NLL (reference; the server's
+        # MLP default is the β-NLL with β = 0.5, chosen for the GP model's NN mean).
         return {
             "kind": "ensemble",
-            "ensemble": {"members": cfg.ensemble_size, "elites": cfg.num_elites, "mlp": mlp},
+            "ensemble": {
+                "members": cfg.ensemble_size,
+                "elites": cfg.num_elites,
+                "mlp": {**mlp, "nll_beta": 0.0},
+            },
             "seed": cfg.seed,
         }
     gp: dict[str, Any] = {"max_epochs": cfg.gp_epochs, "num_inducing": cfg.num_inducing}
@@ -115,100 +160,6 @@ def _model_config(cfg: TrainConfig) -> dict[str, Any]:
         "gp_subsample": cfg.gp_subsample,
         "seed": cfg.seed,
     }
-
-
-# ---- buffers -----------------------------------------------------------------------------
-
-
-class ImaginedBuffer(ReplayBuffer):
-    """SB3's replay buffer with a vectorized ``extend`` and a count of sampled rows."""
-
-    drawn: int = 0
-    """Rows handed to the learner so far (shows which data SAC actually trained on)."""
-
-    def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
-        self.drawn += batch_size
-        return super().sample(batch_size, env)
-
-    def extend(
-        self,
-        obs: Array,
-        next_obs: Array,
-        scaled_actions: Array,
-        rewards: Array,
-        dones: NDArray[np.bool_],
-    ) -> None:
-        n = len(obs)
-        if n == 0:
-            return
-        if n > self.buffer_size:  # only the newest rows survive a FIFO anyway
-            obs, next_obs, scaled_actions, rewards, dones = (
-                x[-self.buffer_size :] for x in (obs, next_obs, scaled_actions, rewards, dones)
-            )
-            n = self.buffer_size
-        idx = (self.pos + np.arange(n)) % self.buffer_size
-        self.observations[idx, 0] = obs
-        self.next_observations[idx, 0] = next_obs
-        self.actions[idx, 0] = scaled_actions
-        self.rewards[idx, 0] = rewards
-        self.dones[idx, 0] = dones
-        self.timeouts[idx, 0] = 0.0
-        if self.pos + n >= self.buffer_size:
-            self.full = True
-        self.pos = (self.pos + n) % self.buffer_size
-
-
-class MixedBuffer(ReplayBuffer):
-    """Samples a fixed share of each batch from real data and the rest from imagination."""
-
-    def __init__(self, imagined: ImaginedBuffer, real: ImaginedBuffer, real_ratio: float):
-        # No storage of its own: it only routes ``sample``.
-        self.imagined, self.real, self.real_ratio = imagined, real, real_ratio
-        self.device = imagined.device
-
-    def size(self) -> int:
-        return self.imagined.size()
-
-    def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
-        n_real = round(batch_size * self.real_ratio) if self.real.size() else 0
-        parts = []
-        if n_real:
-            parts.append(self.real.sample(n_real, env))
-        if batch_size - n_real:
-            parts.append(self.imagined.sample(batch_size - n_real, env))
-        if len(parts) == 1:
-            return parts[0]
-        # Optional fields (e.g. n-step ``discounts``) are None in both parts.
-        return ReplayBufferSamples(
-            *(
-                None if any(x is None for x in xs) else torch.cat(xs)
-                for xs in zip(*parts, strict=True)
-            )
-        )
-
-
-class RealData:
-    """Every real transition, plus which ones the server has not acknowledged yet."""
-
-    def __init__(self, obs_dim: int, act_dim: int, capacity: int) -> None:
-        self.s = np.zeros((capacity, obs_dim))
-        self.a = np.zeros((capacity, act_dim))
-        self.s2 = np.zeros((capacity, obs_dim))
-        self.r = np.zeros(capacity)
-        self.n = 0
-        self.sent = 0
-
-    def add(self, s: Array, a: Array, r: float, s2: Array) -> None:
-        if self.n == len(self.s):  # grow: the real buffer keeps everything
-            for name in ("s", "a", "s2", "r"):
-                x = getattr(self, name)
-                setattr(self, name, np.concatenate([x, np.zeros_like(x)]))
-        self.s[self.n], self.a[self.n], self.r[self.n], self.s2[self.n] = s, a, r, s2
-        self.n += 1
-
-    def unsent(self) -> tuple[Array, Array, Array, Array]:
-        sl = slice(self.sent, self.n)
-        return self.s[sl].copy(), self.a[sl].copy(), self.s2[sl].copy(), self.r[sl].copy()
 
 
 class HallucinatedControl(gym.ActionWrapper):
@@ -244,7 +195,8 @@ class ModelUpdate:
     step: int
     """The real step at which the refit was requested (its data ends there)."""
     version: int
-    fit: Any
+    num_transitions: int
+    seconds_fit_server: float
     q_lo: float | None
     obs: Array
     scaled_actions: Array
@@ -261,6 +213,22 @@ class ModelUpdate:
     so this, not ``real_reward_mean``, is what the imagined reward compares with)."""
 
 
+@dataclass(frozen=True)
+class RefitJob:
+    """What one refit needs, captured in the main thread when it is requested."""
+
+    refit_index: int
+    step: int
+    batch: tuple[Array, Array, Array, Array]
+    """Real rows the server has not acknowledged yet."""
+    start_states: Array
+    start_rewards: Array
+    policy: Callable[[Array], Array]
+    """A frozen copy of the policy: observations → stochastic actions in [-1, 1]."""
+    fit_done: Any = None
+    """A fit report the server already made for this job before a crash (resume only)."""
+
+
 def _request_seed(seed: int, *path: int) -> int:
     """A 64-bit seed for one rollout request, distinct per run, refit, chunk and step."""
     return int(np.random.SeedSequence([seed, *path]).generate_state(2, np.uint64)[0])
@@ -270,40 +238,28 @@ def model_update(
     client: ModelClient,
     cfg: TrainConfig,
     spec: tasks.TaskSpec,
-    refit_index: int,
-    step: int,
-    batch: tuple[Array, Array, Array, Array],
-    start_states: Array,
-    start_rewards: Array,
-    actor: torch.nn.Module,
+    job: RefitJob,
     unscale: Callable[[Array], Array],
 ) -> ModelUpdate:
-    """Push ``batch`` (the real steps up to ``step``), refit, and roll ``start_states`` out
-    ``cfg.horizon`` steps.
-
-    ``start_rewards`` are the real rewards recorded at ``start_states`` (for the log).
-    ``actor`` is a private copy of the policy (the learner keeps training the original in
-    the main thread), ``unscale`` maps its [-1, 1] actions to the environment's bounds.
-    """
+    """Push ``job.batch`` (the real steps up to ``job.step``), refit, and roll the start
+    states out ``cfg.horizon`` steps with ``job.policy``; ``unscale`` maps its [-1, 1]
+    actions to the environment's bounds."""
     t0 = time.perf_counter()
-    if len(batch[0]):
-        client.push_transitions(*batch)
+    if len(job.batch[0]):
+        client.push_transitions(*job.batch)
     t1 = time.perf_counter()
-    report = client.fit()
+    report = job.fit_done if job.fit_done is not None else client.fit()
     t2 = time.perf_counter()
-    params = rule_params(cfg, refit_index)
+    params = rule_params(cfg, job.refit_index)
     out: dict[str, list[Array]] = {k: [] for k in ("s", "a", "r", "s2", "d")}
     version = int(getattr(report, "version", 0))
-    chunks = rollout_requests_per_refit(cfg)
     bs = cfg.rollout_batch_size
-    for c in range(chunks):
-        s = start_states[c * bs : (c + 1) * bs]
+    for c in range(rollout_requests_per_refit(cfg)):
+        s = job.start_states[c * bs : (c + 1) * bs]
         for k in range(cfg.horizon):
             if len(s) == 0:
                 break
-            with torch.no_grad():
-                scaled = actor(torch.as_tensor(s, dtype=torch.float32)).numpy()
-            scaled = scaled.astype(np.float64)
+            scaled = job.policy(s)
             # With hallucinated control the policy's last d outputs are H-UCRL's eta.
             a = unscale(scaled)[:, : spec.act_dim]
             extra = {"eta": scaled[:, spec.act_dim :]} if cfg.rule == "hucrl" else {}
@@ -311,7 +267,7 @@ def model_update(
                 s,
                 a,
                 cfg.rule,
-                seed=_request_seed(cfg.seed, refit_index, c, k),
+                seed=_request_seed(cfg.seed, job.refit_index, c, k),
                 **params,
                 **extra,
             )
@@ -326,11 +282,13 @@ def model_update(
             s = res.next_states[~done]
     t3 = time.perf_counter()
     cat = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in out.items()}
+    r_batch, r_start = job.batch[3], job.start_rewards
     return ModelUpdate(
-        refit_index=refit_index,
-        step=step,
+        refit_index=job.refit_index,
+        step=job.step,
         version=version,
-        fit=report,
+        num_transitions=int(getattr(report, "num_transitions", 0)),
+        seconds_fit_server=float(getattr(report, "seconds", float("nan"))),
         q_lo=params.get("q_lo"),
         obs=cat["s"],
         scaled_actions=cat["a"],
@@ -340,25 +298,25 @@ def model_update(
         seconds_push=t1 - t0,
         seconds_fit=t2 - t1,
         seconds_rollout=t3 - t2,
-        real_reward_mean=float(np.mean(batch[3])) if len(batch[3]) else float("nan"),
-        start_reward_mean=float(np.mean(start_rewards)) if len(start_rewards) else float("nan"),
+        real_reward_mean=float(np.mean(r_batch)) if len(r_batch) else float("nan"),
+        start_reward_mean=float(np.mean(r_start)) if len(r_start) else float("nan"),
     )
 
 
-# ---- evaluation and logging ---------------------------------------------------------------
+# ---- evaluation, timings and logging -------------------------------------------------------
 
 
 def evaluate(
-    act: Callable[[Array], Array], env: gym.Env, episodes: int, seed: int
+    act: Callable[[Array], Array], env: gym.Env, episodes: int
 ) -> tuple[float, float, float]:
     """Mean return, success rate and the mean's standard error over deterministic episodes.
 
-    Episode ``ep`` always resets with ``seed + ep``, so every evaluation of a run faces the
-    same starts (targets, on Reacher) and the curve compares like with like.
+    Episode ``ep`` resets with ``EVAL_SEED_BASE + ep`` in every run: all methods and seeds
+    face the same fixed start states, and every evaluation of a run compares like with like.
     """
     returns, successes = [], []
     for ep in range(episodes):
-        obs, _ = env.reset(seed=seed + ep)
+        obs, _ = env.reset(seed=EVAL_SEED_BASE + ep)
         total, success, done = 0.0, False, False
         while not done:
             obs, r, term, trunc, info = env.step(act(obs))
@@ -369,86 +327,6 @@ def evaluate(
         successes.append(success)
     se = float(np.std(returns, ddof=1) / np.sqrt(episodes)) if episodes > 1 else 0.0
     return float(np.mean(returns)), float(np.mean(successes)), se
-
-
-@dataclass
-class Timings:
-    """Wall seconds per phase of the main thread (the model thread is timed separately)."""
-
-    env: float = 0.0
-    learner: float = 0.0
-    model_wait: float = 0.0
-    imagine_insert: float = 0.0
-    evaluation: float = 0.0
-    model_thread_fit: float = 0.0
-    model_thread_rollout: float = 0.0
-    model_thread_push: float = 0.0
-
-    def as_dict(self) -> dict[str, float]:
-        return {k: round(v, 4) for k, v in self.__dict__.items()}
-
-
-@contextmanager
-def _timed(t: Timings, name: str) -> Iterator[None]:
-    t0 = time.perf_counter()
-    try:
-        yield
-    finally:
-        setattr(t, name, getattr(t, name) + time.perf_counter() - t0)
-
-
-@dataclass
-class RunLog:
-    """CSV, TensorBoard and the learning-curve plot of one run."""
-
-    run_dir: Path
-    tensorboard: bool = True
-    rows: list[dict[str, Any]] = field(default_factory=list)
-    refit_rows: list[dict[str, Any]] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.writer: Any = None
-        if self.tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(str(self.run_dir / "tb"))
-
-    def eval_row(self, row: dict[str, Any]) -> None:
-        self.rows.append(row)
-        _write_csv(self.run_dir / "metrics.csv", self.rows)
-        if self.writer is not None:
-            for k, v in row.items():
-                if isinstance(v, int | float) and k != "step" and math.isfinite(float(v)):
-                    self.writer.add_scalar(k, v, row["step"])
-            self.writer.flush()
-
-    def refit_row(self, row: dict[str, Any]) -> None:
-        self.refit_rows.append(row)
-        _write_csv(self.run_dir / "refits.csv", self.refit_rows)
-        if self.writer is not None:
-            for k in ("seconds_fit", "seconds_rollout", "imagined_reward_mean", "real_reward_mean"):
-                if k in row and math.isfinite(float(row[k])):
-                    self.writer.add_scalar(f"refit/{k}", row[k], row["step"])
-
-    def close(self, title: str) -> None:
-        if self.writer is not None:
-            self.writer.close()
-        from hotgp.plots import plot_run
-
-        plot_run(self.rows, self.refit_rows, self.run_dir / "learning_curve.png", title)
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    keys: list[str] = []
-    for row in rows:
-        keys += [k for k in row if k not in keys]
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    tmp.replace(path)  # atomic: a crash never leaves a half-written CSV
 
 
 # ---- the loop -----------------------------------------------------------------------------
@@ -470,289 +348,474 @@ class RunResult:
     model_version: int
     timings: dict[str, float]
     sac_rows_real: int = 0
-    """Rows of real data SAC's updates sampled."""
+    """Rows of real data the learner's updates sampled."""
     sac_rows_imagined: int = 0
-    """Rows of imagined data SAC's updates sampled."""
+    """Rows of imagined data the learner's updates sampled."""
 
 
-def _make_sac(cfg: TrainConfig, env: gym.Env) -> SAC:
-    sac = SAC(
-        "MlpPolicy",
-        env,
-        learning_rate=cfg.sac_lr,
-        buffer_size=1,  # replaced below: SAC trains from our buffers
-        learning_starts=0,
-        batch_size=cfg.sac_batch_size,
-        tau=cfg.sac_tau,
-        gamma=cfg.sac_gamma,
-        ent_coef=f"auto_{cfg.sac_initial_alpha}",
-        target_update_interval=cfg.sac_target_update_interval,
-        target_entropy=cfg.sac_target_entropy,
-        policy_kwargs={"net_arch": [cfg.sac_hidden_size, cfg.sac_hidden_size]},
-        seed=cfg.seed,
-        device="cpu",
-        verbose=0,
-    )
-    # SB3's configure() makes a /tmp/SB3-<date> folder per call even with no outputs.
-    sac.set_logger(Sb3Logger(folder=None, output_formats=[]))
-    return sac
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be resumed (other config, format, or server state)."""
+
+
+class Trainer:
+    """One run of the MBPO-style loop (model-based when ``client`` is given) or of
+    model-free SAC; see the module docstring for the phases."""
+
+    def __init__(self, cfg: TrainConfig, opts: RunOptions, client: ModelClient | None = None):
+        if (cfg.model_kind is not None) != (client is not None):
+            need = "needs" if cfg.model_kind else "takes no"
+            raise ValueError(f"method {cfg.method!r} {need} model client")
+        self.cfg, self.opts, self.client = cfg, opts, client
+        torch.set_num_threads(opts.torch_threads)
+        self.spec = tasks.TASKS[cfg.task]
+        self.env = tasks.make(cfg.task, seed=cfg.seed)
+        self.eval_env = tasks.make(cfg.task, seed=cfg.seed + 10_000)
+        if cfg.rule == "hucrl":  # the policy also outputs eta (H-UCRL's hallucinated control)
+            self.env = HallucinatedControl(self.env, self.spec.obs_dim)
+            self.eval_env = HallucinatedControl(self.eval_env, self.spec.obs_dim)
+        self.env.action_space.seed(cfg.seed + 2)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.learner: Learner = make_learner(cfg, self.env)
+        obs_space, act_space = self.env.observation_space, self.env.action_space
+        self.real_rb = ImaginedBuffer(
+            cfg.total_steps + cfg.initial_exploration_steps, obs_space, act_space, device="cpu"
+        )
+        self.imagined = ImaginedBuffer(cfg.sac_buffer_size, obs_space, act_space, device="cpu")
+        if client is None:
+            self.learner.replay_buffer = self.real_rb
+        elif cfg.real_data_ratio > 0:
+            self.learner.replay_buffer = MixedBuffer(
+                self.imagined, self.real_rb, cfg.real_data_ratio
+            )
+        else:
+            self.learner.replay_buffer = self.imagined
+        self.data = RealData(
+            self.spec.obs_dim, self.spec.act_dim, cfg.total_steps + cfg.initial_exploration_steps
+        )
+        self.timings = Timings()
+        self.step = 0
+        """Real steps taken after the initial exploration."""
+        self.refits = 0
+        self.version = 0
+        self.q_lo: float | None = None
+        self.server_acked = 0
+        """Real rows the server has acknowledged (or been sent in a running refit)."""
+        self.losses: dict[str, float] = {}
+        self.obs: Array = np.zeros(self.spec.obs_dim)
+        self.pending: Future[ModelUpdate] | None = None
+        self.executor = ThreadPoolExecutor(max_workers=1) if client is not None else None
+        self.wall_before = 0.0
+        """Wall seconds of earlier sessions of a resumed run."""
+        self.started = time.perf_counter()
+        self.ckpt_dir = opts.run_dir / "checkpoint"
+        self.log: RunLog
+        self.bar: Any = None
+
+    # ---- phases ----------------------------------------------------------------------
+
+    def collect(self, deterministic: bool) -> bool:
+        """One real step with the learner's policy; True when the episode ended."""
+        with timed(self.timings, "env"):
+            a = self.learner.predict(self.obs, deterministic=deterministic)
+            return self._env_step(a)
+
+    def _env_step(self, a: Array) -> bool:
+        o2, r, term, trunc, _ = self.env.step(a)
+        self.data.add(self.obs, a[: self.spec.act_dim], float(r), o2)
+        scaled = self.learner.scale_action(a)
+        self.real_rb.extend(self.obs[None], o2[None], scaled[None], np.array([r]), np.array([term]))
+        self.obs = o2
+        if term or trunc:
+            self.obs, _ = self.env.reset()
+        return bool(term or trunc)
+
+    def explore(self) -> None:
+        """The initial exploration steps (not counted in ``total_steps``)."""
+        self.obs, _ = self.env.reset(seed=self.cfg.seed)
+        with timed(self.timings, "env"):
+            for _ in range(self.cfg.initial_exploration_steps):
+                if self.cfg.initial_exploration == "random":
+                    a = self.env.action_space.sample().astype(np.float64)
+                else:
+                    a = self.learner.predict(self.obs, deterministic=False)
+                self._env_step(a)
+
+    def refit(self, fit_done: Any = None) -> Future[ModelUpdate]:
+        """Start a refit on the real data up to now and its imagined rollouts."""
+        assert self.executor is not None and self.client is not None
+        idx = self.rng.integers(0, self.data.n, size=self.cfg.rollouts_per_refit)
+        job = RefitJob(
+            refit_index=self.refits,
+            step=self.step,
+            batch=self.data.rows(self.server_acked),
+            start_states=self.data.s[idx].copy(),
+            start_rewards=self.data.r[idx].copy(),
+            policy=self.learner.policy_snapshot(),
+            fit_done=fit_done,
+        )
+        self.server_acked = self.data.n
+        self.refits += 1
+        return self.executor.submit(
+            model_update, self.client, self.cfg, self.spec, job, self.learner.unscale_action
+        )
+
+    def absorb(self, up: ModelUpdate) -> None:
+        """Move a finished refit's imagined transitions into the learner's buffer."""
+        with timed(self.timings, "imagine_insert"):
+            self.imagined.extend(up.obs, up.next_obs, up.scaled_actions, up.rewards, up.dones)
+        self.version, self.q_lo = up.version, up.q_lo
+        self.timings.fit += up.seconds_fit
+        self.timings.rollout += up.seconds_rollout
+        self.timings.push += up.seconds_push
+        self.log.refit_row(
+            {
+                "step": self.step,
+                "refit": up.refit_index,
+                "model/requested_at_step": up.step,
+                "model/version": up.version,
+                "model/q_lo": up.q_lo if up.q_lo is not None else float("nan"),
+                "model/num_transitions": up.num_transitions,
+                "model/imagined": len(up.rewards),
+                "model/imagined_reward_mean": float(np.mean(up.rewards))
+                if len(up.rewards)
+                else 0.0,
+                "model/real_reward_mean": up.real_reward_mean,
+                "model/start_reward_mean": up.start_reward_mean,
+                "time/push": round(up.seconds_push, 4),
+                "time/fit": round(up.seconds_fit, 4),
+                "time/fit_server": up.seconds_fit_server,
+                "time/rollout": round(up.seconds_rollout, 4),
+            }
+        )
+
+    def wait_for_model(self) -> None:
+        """Absorb the running refit, waiting for it if needed."""
+        if self.pending is not None:
+            with timed(self.timings, "model_wait"):
+                up = self.pending.result()
+            self.pending = None
+            self.absorb(up)
+
+    def update(self) -> None:
+        """``sac_updates_per_step`` gradient steps, once the buffer holds a batch."""
+        if self.learner.replay_buffer.size() >= self.cfg.sac_batch_size:
+            with timed(self.timings, "learner"):
+                self.losses = self.learner.train(self.cfg.sac_updates_per_step)
+
+    def evaluate(self) -> None:
+        """Deterministic episodes from the fixed start states; one metrics.csv row."""
+        with timed(self.timings, "evaluation"):
+            ret, succ, se = evaluate(
+                lambda o: self.learner.predict(o, deterministic=True),
+                self.eval_env,
+                self.cfg.eval_episodes,
+            )
+        row = {
+            "step": self.step,
+            "eval/return": ret,
+            "eval/return_se": se,
+            "eval/success": succ,
+            "model/version": self.version,
+            "model/refits": self.refits,
+            "model/q_lo": self.q_lo if self.q_lo is not None else float("nan"),
+            "train/updates": int(self.learner.n_updates),
+            **{f"train/{k}": v for k, v in self.losses.items()},
+            "time/wall": round(self.wall(), 3),
+            **{f"time/{k}": v for k, v in self.timings.as_dict().items()},
+        }
+        self.log.eval_row(row)
+        if self.bar is not None:
+            self.bar.set_postfix(ret=f"{ret:.2f}", v=self.version)
+
+    def checkpoint(self) -> None:
+        """Everything a resumed run needs, written atomically (``checkpoint/state.pkl``)."""
+        if self.pending is not None:
+            raise RuntimeError("checkpoint with a refit in flight")  # the loop never does
+        with timed(self.timings, "checkpoint"):
+            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+            state = {
+                "format": CHECKPOINT_FORMAT,
+                "train": self.cfg.to_dict(),
+                "model_name": getattr(self.client, "model", None),
+                "step": self.step,
+                "refits": self.refits,
+                "version": self.version,
+                "q_lo": self.q_lo,
+                "server_acked": self.server_acked,
+                "losses": self.losses,
+                "data": self.data.state(),
+                "real_rb": self.real_rb.state(),
+                "imagined": self.imagined.state(),
+                "learner": self.learner.state_dict(),
+                "rng": self.rng.bit_generator.state,
+                # SB3's replay buffers sample with numpy's global RNG.
+                "np_global": np.random.get_state(),
+                "timings": asdict(self.timings),
+                "wall": self.wall(),
+                "rows": self.log.rows,
+                "refit_rows": self.log.refit_rows,
+            }
+            atomic_pickle(self.ckpt_dir / "state.pkl", state)
+
+    # ---- driving the phases ------------------------------------------------------------
+
+    def wall(self) -> float:
+        return self.wall_before + time.perf_counter() - self.started
+
+    def _at_refit(self) -> bool:
+        c = self.cfg
+        return self.client is not None and self.step % c.refit_every == 0
+
+    def _checkpoints(self) -> bool:
+        return self.opts.checkpoint_every != 0
+
+    def after_step(self, resumed_fit: Any = None, resuming: bool = False) -> None:
+        """Everything the loop does at ``self.step`` after its real step: refit (the last
+        step's is skipped: no update would use its rollouts), checkpoint, absorb, update,
+        evaluate. ``resuming``: this step's checkpoint was just loaded."""
+        c = self.cfg
+        last = self.step >= c.total_steps
+        if self._at_refit():
+            if not resuming:
+                self.wait_for_model()  # the previous refit must land first
+                if self._checkpoints():
+                    self.checkpoint()
+            if not last:
+                self.pending = self.refit(resumed_fit)
+                if not self.opts.async_model or self.step == 0:
+                    self.wait_for_model()  # the very first refit is always waited for
+        elif self.client is None and self._checkpoints() and not resuming:
+            every = self.opts.checkpoint_every or c.refit_every
+            if self.step % every == 0:
+                self.checkpoint()
+        if self.pending is not None and self.pending.done():
+            self.absorb(self.pending.result())
+            self.pending = None
+        if self.step > 0:
+            self.update()
+        if self.step % c.eval_every == 0 or last:
+            self.evaluate()
+
+    def run(self, resume: bool = False) -> RunResult:
+        """The loop from the start, or from the checkpoint in the run directory."""
+        c, opts = self.cfg, self.opts
+        state = self._load_checkpoint() if resume else None
+        opts.run_dir.mkdir(parents=True, exist_ok=True)
+        if state is None:
+            shutil.rmtree(opts.run_dir / "tb", ignore_errors=True)  # a fresh start's events only
+            (opts.run_dir / "refits.csv").unlink(missing_ok=True)
+            self._write_config()
+        self.log = RunLog(
+            opts.run_dir, tensorboard=opts.tensorboard, purge_step=state["step"] if state else None
+        )
+        try:
+            if state is None:
+                self.explore()
+                if self.client is not None:
+                    self.client.create(
+                        self.spec.obs_dim, self.spec.act_dim, model_config(c, opts.model_overrides)
+                    )
+                self._open_bar()
+                self.after_step()  # step 0: the first refit, the first evaluation
+            else:
+                self._restore(state)
+                self._open_bar()
+                self.after_step(resumed_fit=self._server_fit_since(state), resuming=True)
+            while self.step < c.total_steps:
+                if self.step % c.epoch_length == 0:
+                    self.obs, _ = self.env.reset()  # the reference resets at iteration start
+                self.collect(deterministic=c.real_actions == "mean")
+                self.step += 1
+                if self.bar is not None:
+                    self.bar.update(1)
+                self.after_step()
+            self.wait_for_model()
+        finally:
+            if self.bar is not None:
+                self.bar.close()
+            if self.executor is not None:
+                self.executor.shutdown(wait=True, cancel_futures=True)
+            self.log.close(f"{c.method} on {c.task} (seed {c.seed}, {c.learner})")
+            self.env.close()
+            self.eval_env.close()
+        result = self._finish()
+        if opts.delete_model_at_end and self.client is not None:
+            delete = getattr(self.client, "delete", None)
+            if delete is None:
+                raise RuntimeError("this client cannot delete models")
+            delete()
+        return result
+
+    def _open_bar(self) -> None:
+        if self.opts.progress:
+            from tqdm.auto import tqdm
+
+            c = self.cfg
+            self.bar = tqdm(
+                total=c.total_steps,
+                initial=self.step,
+                desc=f"{c.method} {c.task} s{c.seed}",
+                unit="step",
+            )
+
+    # ---- resume --------------------------------------------------------------------------
+
+    def _write_config(self) -> None:
+        opts = {k: v for k, v in self.opts.__dict__.items() if k != "run_dir"}
+        doc = {
+            "train": self.cfg.to_dict(),
+            "options": {**opts, "run_dir": str(self.opts.run_dir)},
+            "model_name": getattr(self.client, "model", None),
+            "provenance": {**provenance(), "server_build": self.opts.server_build},
+        }
+        (self.opts.run_dir / "config.json").write_text(json.dumps(doc, indent=2))
+
+    def _load_checkpoint(self) -> dict[str, Any]:
+        path = self.ckpt_dir / "state.pkl"
+        try:
+            with path.open("rb") as f:
+                state: dict[str, Any] = pickle.load(f)
+        except FileNotFoundError as exc:
+            raise CheckpointError(f"no checkpoint at {path}") from exc
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(f"{path}: checkpoint format {state.get('format')!r} unknown")
+        if state["train"] != self.cfg.to_dict():
+            diff = sorted(
+                k for k in state["train"] if state["train"][k] != self.cfg.to_dict().get(k)
+            )
+            raise CheckpointError(f"{path} was written with another config (differs in {diff})")
+        name = getattr(self.client, "model", None)
+        if state["model_name"] != name:
+            raise CheckpointError(
+                f"{path} trained server model {state['model_name']!r}, this run names {name!r}"
+            )
+        return state
+
+    def _restore(self, st: Mapping[str, Any]) -> None:
+        self.step, self.refits, self.version = st["step"], st["refits"], st["version"]
+        self.q_lo, self.losses = st["q_lo"], dict(st["losses"])
+        self.data.load_state(st["data"])
+        self.real_rb.load_state(st["real_rb"])
+        self.imagined.load_state(st["imagined"])
+        self.learner.load_state_dict(st["learner"])
+        self.rng.bit_generator.state = st["rng"]
+        np.random.set_state(st["np_global"])
+        self.timings = Timings(**st["timings"])
+        self.wall_before = float(st["wall"])
+        self.started = time.perf_counter()
+        self.log.restore(st["rows"], st["refit_rows"])
+        self.server_acked = st["server_acked"]
+        # The episode in progress at the checkpoint is cut; a fresh one starts here.
+        reset_seed = int(np.random.SeedSequence([self.cfg.seed, 7, self.step]).generate_state(1)[0])
+        self.obs, _ = self.env.reset(seed=reset_seed)
+
+    def _server_fit_since(self, st: Mapping[str, Any]) -> Any:
+        """What the server did after the checkpoint, for the refit that follows it: how
+        many of the rows it has (``server_acked``), and the fit report if that refit's fit
+        had finished before the crash (None: fit again)."""
+        if self.client is None or st["step"] >= self.cfg.total_steps:
+            return None
+        try:
+            status = self.client.status()
+        except HotGpError as exc:
+            if exc.code != "UNKNOWN_MODEL":
+                raise
+            # The server lost the model (a new data dir): rebuild it from the run's own copy
+            # of the real data. Its versions restart, which the refit log will show.
+            warnings.warn(
+                f"server has no model {self.client.model!r}: re-creating it from the "
+                f"checkpoint's {self.data.n} real transitions",
+                stacklevel=2,
+            )
+            spec, c = self.spec, self.cfg
+            self.client.create(
+                spec.obs_dim, spec.act_dim, model_config(c, self.opts.model_overrides)
+            )
+            self.server_acked = 0
+            self.version = 0
+            return None
+        while getattr(status, "fitting", False):  # a fit started before the crash
+            time.sleep(0.5)
+            status = self.client.status()
+        have = int(getattr(status, "num_received", None) or status.num_transitions)
+        if have not in (self.data.n, self.server_acked):
+            raise CheckpointError(
+                f"the server holds {have} transitions of model {self.client.model!r}, the "
+                f"checkpoint at step {self.step} has {self.server_acked} acknowledged and "
+                f"{self.data.n} in all: not the run this checkpoint belongs to"
+            )
+        self.server_acked = have
+        if status.version == self.version:
+            return None
+        if status.version == self.version + 1 and have == self.data.n:
+            return status.last_fit  # the refit's fit finished; only its rollouts are redone
+        raise CheckpointError(
+            f"server model {self.client.model!r} is at version {status.version}, the checkpoint "
+            f"at step {self.step} expects {self.version} or {self.version + 1}"
+        )
+
+    def _finish(self) -> RunResult:
+        c = self.cfg
+        returns = [r["eval/return"] for r in self.log.rows]
+        steps = c.total_steps + c.initial_exploration_steps
+        wall = self.wall()
+        t = self.timings.as_dict()
+        result = RunResult(
+            run_dir=self.opts.run_dir,
+            initial_return=float(returns[0]),
+            final_return=float(returns[-1]),
+            best_return=float(max(returns)),
+            final_success=float(self.log.rows[-1]["eval/success"]),
+            real_steps=c.total_steps,
+            wall_seconds=wall,
+            # Evaluation episodes are not part of the loop's cost.
+            seconds_per_real_step=(wall - t["evaluation"]) / max(steps, 1),
+            model_version=self.version,
+            timings=t,
+            sac_rows_real=self.real_rb.drawn,
+            sac_rows_imagined=self.imagined.drawn,
+        )
+        write_summary(c, result)
+        shutil.rmtree(self.ckpt_dir, ignore_errors=True)  # finished: summary.json says so
+        return result
+
+
+def write_summary(cfg: TrainConfig, result: RunResult) -> None:
+    """``summary.json``: the result, per-step timings and the commit (marks a finished run)."""
+    steps = cfg.total_steps + cfg.initial_exploration_steps
+    doc = {
+        **result.__dict__,
+        "run_dir": str(result.run_dir),
+        "task": cfg.task,
+        "method": cfg.method,
+        "seed": cfg.seed,
+        "learner": cfg.learner,
+        "timings_per_step": {k: v / max(steps, 1) for k, v in result.timings.items()},
+        **provenance(),
+    }
+    tmp = result.run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=2))
+    tmp.replace(result.run_dir / "summary.json")
+
+
+def has_checkpoint(run_dir: Path) -> bool:
+    """A resumable checkpoint exists in ``run_dir``."""
+    return (run_dir / "checkpoint" / "state.pkl").is_file()
 
 
 def train(
     cfg: TrainConfig,
     opts: RunOptions,
     client: ModelClient | None = None,
+    resume: bool = False,
 ) -> RunResult:
-    """Run ``cfg`` (model-based methods need ``client``, a model of their own)."""
+    """Run ``cfg`` (model-based methods need ``client``, a model of their own);
+    ``resume`` continues from the checkpoint in ``opts.run_dir``."""
     if cfg.method == "ppo":
+        if resume:
+            raise CheckpointError("ppo runs do not checkpoint: start it again")
         return train_ppo(cfg, opts)
-    if (cfg.model_kind is not None) != (client is not None):
-        raise ValueError(
-            f"method {cfg.method!r} {'needs' if cfg.model_kind else 'takes no'} model client"
-        )
-    torch.set_num_threads(opts.torch_threads)
-    spec = tasks.TASKS[cfg.task]
-    env = tasks.make(cfg.task, seed=cfg.seed)
-    eval_env = tasks.make(cfg.task, seed=cfg.seed + 10_000)
-    if cfg.rule == "hucrl":  # the policy also outputs eta (H-UCRL's hallucinated control)
-        env = HallucinatedControl(env, spec.obs_dim)
-        eval_env = HallucinatedControl(eval_env, spec.obs_dim)
-    env.action_space.seed(cfg.seed + 2)
-    rng = np.random.default_rng(cfg.seed)
-    (opts.run_dir).mkdir(parents=True, exist_ok=True)
-    (opts.run_dir / "config.json").write_text(
-        json.dumps(
-            {"train": cfg.to_dict(), "options": {**opts.__dict__, "run_dir": str(opts.run_dir)}},
-            indent=2,
-        )
-    )
-    log = RunLog(opts.run_dir, tensorboard=opts.tensorboard)
-    sac = _make_sac(cfg, env)
-    obs_space, act_space = env.observation_space, env.action_space
-    real_rb = ImaginedBuffer(
-        cfg.total_steps + cfg.initial_exploration_steps, obs_space, act_space, device="cpu"
-    )
-    imagined = ImaginedBuffer(cfg.sac_buffer_size, obs_space, act_space, device="cpu")
-    if client is None:
-        sac.replay_buffer = real_rb
-    elif cfg.real_data_ratio > 0:
-        sac.replay_buffer = MixedBuffer(imagined, real_rb, cfg.real_data_ratio)
-    else:
-        sac.replay_buffer = imagined
-    data = RealData(spec.obs_dim, spec.act_dim, 1024)
-    timings = Timings()
-    started = time.perf_counter()
-
-    def act(o: Array, deterministic: bool) -> Array:
-        a, _ = sac.predict(o, deterministic=deterministic)
-        return np.asarray(a, dtype=np.float64)
-
-    def env_step(o: Array, a: Array) -> tuple[Array, bool]:
-        o2, r, term, trunc, _ = env.step(a)
-        data.add(o, a[: spec.act_dim], float(r), o2)
-        real_rb.extend(
-            o[None], o2[None], sac.policy.scale_action(a)[None], np.array([r]), np.array([term])
-        )
-        return o2, bool(term or trunc)
-
-    # Initial exploration (not counted in total_steps).
-    obs, _ = env.reset(seed=cfg.seed)
-    with _timed(timings, "env"):
-        for _ in range(cfg.initial_exploration_steps):
-            if cfg.initial_exploration == "random":
-                a = env.action_space.sample().astype(np.float64)
-            else:
-                a = act(obs, deterministic=False)
-            obs, done = env_step(obs, a)
-            if done:
-                obs, _ = env.reset()
-
-    executor = ThreadPoolExecutor(max_workers=1) if client is not None else None
-    pending: Future[ModelUpdate] | None = None
-    refits = 0
-    version = 0
-    q_lo: float | None = None
-    last: dict[str, float] = {}
-
-    def submit(step: int) -> Future[ModelUpdate]:
-        nonlocal refits
-        assert executor is not None and client is not None
-        batch = data.unsent()
-        data.sent = data.n
-        idx = rng.integers(0, data.n, size=cfg.rollouts_per_refit)
-        actor = copy.deepcopy(sac.actor)
-        actor.eval()
-        fut = executor.submit(
-            model_update,
-            client,
-            cfg,
-            spec,
-            refits,
-            step,
-            batch,
-            data.s[idx].copy(),
-            data.r[idx].copy(),
-            actor,
-            sac.policy.unscale_action,
-        )
-        refits += 1
-        return fut
-
-    def absorb(up: ModelUpdate, step: int) -> None:
-        nonlocal version, q_lo
-        with _timed(timings, "imagine_insert"):
-            imagined.extend(up.obs, up.next_obs, up.scaled_actions, up.rewards, up.dones)
-        version, q_lo = up.version, up.q_lo
-        timings.model_thread_fit += up.seconds_fit
-        timings.model_thread_rollout += up.seconds_rollout
-        timings.model_thread_push += up.seconds_push
-        log.refit_row(
-            {
-                "step": step,
-                "refit": up.refit_index,
-                "requested_at_step": up.step,
-                "version": up.version,
-                "q_lo": up.q_lo if up.q_lo is not None else float("nan"),
-                "num_transitions": int(getattr(up.fit, "num_transitions", 0)),
-                "seconds_push": round(up.seconds_push, 4),
-                "seconds_fit": round(up.seconds_fit, 4),
-                "seconds_fit_server": float(getattr(up.fit, "seconds", float("nan"))),
-                "seconds_rollout": round(up.seconds_rollout, 4),
-                "imagined": len(up.rewards),
-                "imagined_reward_mean": float(np.mean(up.rewards)) if len(up.rewards) else 0.0,
-                "real_reward_mean": up.real_reward_mean,
-                "start_reward_mean": up.start_reward_mean,
-            }
-        )
-
-    if client is not None:
-        client.create(spec.obs_dim, spec.act_dim, model_config(cfg, opts.model_overrides))
-        with _timed(timings, "model_wait"):
-            absorb(submit(0).result(), 0)
-
-    def do_eval(step: int) -> None:
-        with _timed(timings, "evaluation"):
-            ret, succ, se = evaluate(
-                lambda o: act(o, deterministic=True), eval_env, cfg.eval_episodes, cfg.seed
-            )
-        wall = time.perf_counter() - started
-        row = {
-            "step": step,
-            "wall_seconds": round(wall, 3),
-            "eval_return": ret,
-            "eval_return_se": se,
-            "eval_success": succ,
-            "model_version": version,
-            "refits": refits,
-            "q_lo": q_lo if q_lo is not None else float("nan"),
-            "sac_updates": int(sac._n_updates),
-            **last,
-            **{f"t_{k}": v for k, v in timings.as_dict().items()},
-        }
-        log.eval_row(row)
-        if bar is not None:
-            bar.set_postfix(ret=f"{ret:.2f}", v=version)
-
-    bar = None
-    if opts.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.total_steps, desc=f"{cfg.method} {cfg.task} s{cfg.seed}", unit="step")
-    sb3_logger = sac.logger
-    try:
-        do_eval(0)
-        step = 0
-        while step < cfg.total_steps:
-            obs, _ = env.reset()  # the reference resets at every iteration start
-            for _ in range(cfg.epoch_length):
-                if step >= cfg.total_steps:
-                    break
-                with _timed(timings, "env"):
-                    obs, done = env_step(obs, act(obs, deterministic=cfg.real_actions == "mean"))
-                    if done:
-                        obs, _ = env.reset()
-                step += 1
-                if client is not None and step % cfg.refit_every == 0:
-                    if pending is not None:  # the previous refit must land first
-                        with _timed(timings, "model_wait"):
-                            absorb(pending.result(), step)
-                    pending = submit(step)
-                    if not opts.async_model:
-                        with _timed(timings, "model_wait"):
-                            absorb(pending.result(), step)
-                        pending = None
-                if pending is not None and pending.done():
-                    absorb(pending.result(), step)
-                    pending = None
-                if sac.replay_buffer.size() >= cfg.sac_batch_size:
-                    with _timed(timings, "learner"):
-                        sac.train(cfg.sac_updates_per_step, cfg.sac_batch_size)
-                    vals = sb3_logger.name_to_value
-                    last = {
-                        k.split("/")[1]: float(vals[k])
-                        for k in ("train/critic_loss", "train/actor_loss", "train/ent_coef")
-                        if k in vals
-                    }
-                if bar is not None:
-                    bar.update(1)
-                if step % cfg.eval_every == 0 or step == cfg.total_steps:
-                    do_eval(step)
-        if pending is not None:
-            absorb(pending.result(), step)
-            pending = None
-    finally:
-        if bar is not None:
-            bar.close()
-        if executor is not None:
-            executor.shutdown(wait=True, cancel_futures=True)
-        log.close(f"{cfg.method} on {cfg.task} (seed {cfg.seed})")
-        env.close()
-        eval_env.close()
-    result = _result(
-        cfg,
-        opts,
-        log,
-        started,
-        timings,
-        version,
-        steps=cfg.total_steps + cfg.initial_exploration_steps,
-        sac_rows_real=real_rb.drawn,
-        sac_rows_imagined=imagined.drawn,
-    )
-    return result
-
-
-def _result(
-    cfg: TrainConfig,
-    opts: RunOptions,
-    log: RunLog,
-    started: float,
-    timings: Timings,
-    version: int,
-    steps: int,
-    **rows: int,
-) -> RunResult:
-    """The run's summary (also written to ``summary.json``)."""
-    wall = time.perf_counter() - started
-    returns = [r["eval_return"] for r in log.rows]
-    result = RunResult(
-        run_dir=opts.run_dir,
-        initial_return=float(returns[0]),
-        final_return=float(returns[-1]),
-        best_return=float(max(returns)),
-        final_success=float(log.rows[-1]["eval_success"]),
-        real_steps=cfg.total_steps,
-        wall_seconds=wall,
-        # Evaluation episodes are not part of the loop's cost.
-        seconds_per_real_step=(wall - timings.evaluation) / max(steps, 1),
-        model_version=version,
-        timings=timings.as_dict(),
-        **rows,
-    )
-    (opts.run_dir / "summary.json").write_text(
-        json.dumps({**result.__dict__, "run_dir": str(result.run_dir)}, indent=2)
-    )
-    return result
+    return Trainer(cfg, opts, client).run(resume=resume)
 
 
 def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
@@ -763,7 +826,9 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
     env = tasks.make(cfg.task, seed=cfg.seed)
     eval_env = tasks.make(cfg.task, seed=cfg.seed + 10_000)
     opts.run_dir.mkdir(parents=True, exist_ok=True)
-    (opts.run_dir / "config.json").write_text(json.dumps({"train": cfg.to_dict()}, indent=2))
+    (opts.run_dir / "config.json").write_text(
+        json.dumps({"train": cfg.to_dict(), "provenance": provenance()}, indent=2)
+    )
     log = RunLog(opts.run_dir, tensorboard=opts.tensorboard)
     # SB3's default rollout of 2048 steps would overrun short budgets.
     n_steps = min(2048, max(64, cfg.total_steps))
@@ -776,7 +841,8 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
         device="cpu",
         verbose=0,
     )
-    ppo.set_logger(Sb3Logger(folder=None, output_formats=[]))  # see _make_sac
+    # SB3's configure() makes a /tmp/SB3-<date> folder per call even with no outputs.
+    ppo.set_logger(Sb3Logger(folder=None, output_formats=[]))
     started = time.perf_counter()
     timings = Timings()
 
@@ -785,15 +851,15 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
         return np.asarray(a)
 
     def do_eval(step: int) -> None:
-        with _timed(timings, "evaluation"):
-            ret, succ, se = evaluate(act, eval_env, cfg.eval_episodes, cfg.seed)
+        with timed(timings, "evaluation"):
+            ret, succ, se = evaluate(act, eval_env, cfg.eval_episodes)
         log.eval_row(
             {
                 "step": step,
-                "wall_seconds": round(time.perf_counter() - started, 3),
-                "eval_return": ret,
-                "eval_return_se": se,
-                "eval_success": succ,
+                "eval/return": ret,
+                "eval/return_se": se,
+                "eval/success": succ,
+                "time/wall": round(time.perf_counter() - started, 3),
             }
         )
 
@@ -810,7 +876,7 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
             if self.num_timesteps % cfg.eval_every == 0:
                 do_eval(self.num_timesteps)
                 if bar is not None:
-                    bar.set_postfix(ret=f"{log.rows[-1]['eval_return']:.2f}")
+                    bar.set_postfix(ret=f"{log.rows[-1]['eval/return']:.2f}")
             return self.num_timesteps < cfg.total_steps  # stop at the budget
 
     do_eval(0)
@@ -822,4 +888,19 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
         if bar is not None:
             bar.close()
         log.close(f"ppo on {cfg.task} (seed {cfg.seed})")
-    return _result(cfg, opts, log, started, timings, 0, steps=cfg.total_steps)
+    wall = time.perf_counter() - started
+    returns = [r["eval/return"] for r in log.rows]
+    result = RunResult(
+        run_dir=opts.run_dir,
+        initial_return=float(returns[0]),
+        final_return=float(returns[-1]),
+        best_return=float(max(returns)),
+        final_success=float(log.rows[-1]["eval/success"]),
+        real_steps=cfg.total_steps,
+        wall_seconds=wall,
+        seconds_per_real_step=(wall - timings.evaluation) / max(cfg.total_steps, 1),
+        model_version=0,
+        timings=timings.as_dict(),
+    )
+    write_summary(cfg, result)
+    return result
