@@ -226,7 +226,7 @@ def test_hucrl_with_learned_eta(tmp_path: Path, hotgpd: Any) -> None:
         tmp_path, hotgpd, "hucrl", "loop-hucrl-eta", hucrl_mode="eta", total_steps=100
     )
     assert cfg.rule == "hucrl"
-    assert result.model_version == status.version >= 2
+    assert result.model_version == status.version == 1  # no refit at the final step
     # The model saw the real action dims only; SAC trained on imagined rows.
     assert status.action_dim == 2
     assert result.sac_rows_imagined > 0 and result.sac_rows_real == 0
@@ -242,8 +242,9 @@ def test_compare_methods_by_seeds(tmp_path: Path, hotgpd: Any) -> None:
     proc = _cli(*args, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     base = tmp_path / "cmp"
-    summary = json.loads((base / "summary.json").read_text())
-    assert set(summary) == {"mean", "sac"}
+    doc = json.loads((base / "summary.json").read_text())
+    summary = doc["methods"]
+    assert set(summary) == {"mean", "sac"} and doc["unfinished"] == []
     assert all(np.isfinite(s["final_mean"]) and s["final_ci95"] >= 0 for s in summary.values())
     assert (base / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
     for method in ("mean", "sac"):

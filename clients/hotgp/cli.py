@@ -30,6 +30,7 @@ from typing import Any
 
 from hotgp.config import METHODS, TASK_HYPERPARAMS, TrainConfig, resolve
 from hotgp.errors import HotGpError
+from hotgp.study import add_study_parser
 
 DEMO: dict[str, Any] = {
     # A short budget that finishes well inside 15 minutes on 2 cores (measured: see README).
@@ -340,7 +341,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 ]
             curves.setdefault(method, []).append(rows)
     summary = plot_compare(curves, base / "learning_curves.png", f"{args.task}: methods × seeds")
-    (base / "summary.json").write_text(json.dumps({**summary, "unfinished": missing}, indent=2))
+    (base / "summary.json").write_text(json.dumps({"methods": summary, "unfinished": missing}, indent=2))
     for method, s in summary.items():
         print(
             f"{method:22s} return at step {s['final_step']}: {s['final_mean']:.3f} ± "
@@ -434,6 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _common(p)
     p.set_defaults(func=cmd_compare)
+    add_study_parser(sub)
 
     p = sub.add_parser("demo", help="the README's main job: short HOT-GP run on sparse Reacher")
     p.add_argument("--sync-model", action="store_true")

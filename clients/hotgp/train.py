@@ -496,6 +496,14 @@ class Trainer:
             self.pending = None
             self.absorb(up)
 
+    def flush(self) -> None:
+        """Push the real steps no refit has sent (the final step's refit is skipped, but
+        the server keeps every real step the run took)."""
+        if self.client is not None and self.server_acked < self.data.n:
+            with timed(self.timings, "push"):
+                self.client.push_transitions(*self.data.rows(self.server_acked))
+            self.server_acked = self.data.n
+
     def update(self) -> None:
         """``sac_updates_per_step`` gradient steps, once the buffer holds a batch."""
         if self.learner.replay_buffer.size() >= self.cfg.sac_batch_size:
@@ -630,6 +638,7 @@ class Trainer:
                     self.bar.update(1)
                 self.after_step()
             self.wait_for_model()
+            self.flush()
         finally:
             if self.bar is not None:
                 self.bar.close()
