@@ -341,7 +341,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 ]
             curves.setdefault(method, []).append(rows)
     summary = plot_compare(curves, base / "learning_curves.png", f"{args.task}: methods × seeds")
-    (base / "summary.json").write_text(json.dumps({"methods": summary, "unfinished": missing}, indent=2))
+    (base / "summary.json").write_text(
+        json.dumps({"methods": summary, "unfinished": missing}, indent=2)
+    )
     for method, s in summary.items():
         print(
             f"{method:22s} return at step {s['final_step']}: {s['final_mean']:.3f} ± "
