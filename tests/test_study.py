@@ -1,0 +1,409 @@
+"""``hotgp study``: spec validation, commands for schedulers, failures, the report, and a
+smoke study against the real CLI and a real hotgpd that is killed and resumed."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hotgp.study import Launch, Places, SpecError, load_study, run_study
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SMOKE = REPO_ROOT / "studies" / "smoke.toml"
+
+
+def _cli(*args: str, timeout: float = 60, **kwargs: Any) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "hotgp", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+        **kwargs,
+    )
+
+
+def _dirs(tmp_path: Path) -> list[str]:
+    """Everything the study writes goes below tmp_path, never into the repository."""
+    return [
+        "--study-dir",
+        str(tmp_path / "study"),
+        "--results-dir",
+        str(tmp_path / "results"),
+        "--report-dir",
+        str(tmp_path / "report"),
+    ]
+
+
+def _spec(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "spec.toml"
+    path.write_text(text)
+    return path
+
+
+# ---- the spec --------------------------------------------------------------------------
+
+
+def test_every_shipped_spec_validates() -> None:
+    specs = sorted((REPO_ROOT / "studies").glob("*.toml"))
+    assert {p.stem for p in specs} >= {
+        "smoke",
+        "sparse-reacher-main",
+        "sparse-reacher-ablations",
+        "runtime",
+        "pusher-dense",
+    }
+    for path in specs:
+        study = load_study(path)
+        assert study.runs, path
+    main = load_study(REPO_ROOT / "studies" / "sparse-reacher-main.toml")
+    assert len(main.runs) == 6 * 5
+    assert {r.method for r in main.runs} == {
+        "hot-gp",
+        "mbpo",
+        "optimistic-mbpo",
+        "sample",
+        "mean",
+        "sac",
+    }
+    ablations = load_study(REPO_ROOT / "studies" / "sparse-reacher-ablations.toml")
+    no_coreg = [r for r in ablations.runs if r.variant == "no-coreg"]
+    assert no_coreg and all('gp.mixer="identity"' in r.model_sets for r in no_coreg)
+
+
+def test_spec_with_unknown_method_fails_before_starting_anything(tmp_path: Path) -> None:
+    spec = _spec(
+        tmp_path,
+        'name = "bad"\n[[grid]]\ntasks = ["reacher"]\nmethods = ["sac", "no-such-method"]\n'
+        "seeds = [0]\n",
+    )
+    proc = _cli("study", str(spec), *_dirs(tmp_path))
+    assert proc.returncode == 2, proc.stderr
+    assert "unknown method" in proc.stderr and "no-such-method" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "study").exists(), "a run dir was made for an invalid spec"
+
+
+def test_spec_errors_are_all_listed(tmp_path: Path) -> None:
+    spec = _spec(
+        tmp_path,
+        """
+name = "bad"
+colour = "red"
+[defaults]
+seed = 3
+total_steps = 2e4
+[[grid]]
+tasks = ["reacher", "no-such-task"]
+methods = ["sac"]
+seeds = [0]
+oops = 1
+[[grid]]
+tasks = ["reacher"]
+methods = ["sac"]
+seeds = [0, 1]
+set = { total_steps = 100 }
+[[grid]]
+tasks = ["reacher"]
+methods = ["sac"]
+seeds = [1]
+set = { total_steps = 100 }
+[[grid]]
+tasks = ["reacher"]
+methods = ["sac"]
+seeds = [2]
+set = { no_such_key = 1 }
+""",
+    )
+    with pytest.raises(SpecError) as info:
+        load_study(spec)
+    text = str(info.value)
+    for needle in (
+        "['colour']",
+        "['seed'] come from the grid's axes",
+        "['oops']",
+        "unknown task(s) ['no-such-task']",
+        "total_steps='20000.0': not a valid",
+        "run reacher/sac/seed1 is also made by [[grid]] #2",
+        "unknown config key 'no_such_key'",
+    ):
+        assert needle in text, (needle, text)
+
+
+def test_variants_name_runs_and_merge_overrides(tmp_path: Path) -> None:
+    spec = _spec(
+        tmp_path,
+        """
+name = "abl"
+[defaults]
+total_steps = 300
+q_lo_end = 0.3
+[model_defaults]
+gp = { num_inducing = 16, max_epochs = 30 }
+[[grid]]
+tasks = ["sparse-reacher-c0.1"]
+methods = ["hot-gp"]
+seeds = [4]
+variant = "qlo05"
+set = { q_lo_end = 0.5 }
+model_set = { gp = { mixer = "identity" } }
+""",
+    )
+    (run,) = load_study(spec).runs
+    assert run.run_id == "sparse-reacher-c0.1/hot-gp-qlo05/seed4"
+    assert run.model_name("abl") == "abl.sparse-reacher-c0.1.hot-gp-qlo05.s4"
+    assert "q_lo_end=0.5" in run.sets and "q_lo_end=0.3" not in run.sets
+    assert set(run.model_sets) == {
+        "gp.num_inducing=16",
+        "gp.max_epochs=30",
+        'gp.mixer="identity"',
+    }
+
+
+# ---- commands for a scheduler ----------------------------------------------------------
+
+
+def test_print_commands_one_per_unfinished_run(tmp_path: Path) -> None:
+    study = load_study(SMOKE)
+    places = Places.of(study, tmp_path / "study", tmp_path / "results", tmp_path / "report")
+    done = places.run_dir(study.runs[0])  # sac: finished
+    done.mkdir(parents=True)
+    (done / "summary.json").write_text("{}")
+
+    proc = _cli("study", str(SMOKE), *_dirs(tmp_path), "--print-commands", "--endpoint", "tcp/h:1")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 1, proc.stdout
+    run_dir = places.run_dir(study.runs[1])
+    words = shlex.split(lines[0])
+    assert words[:3] == ["mkdir", "-p", str(run_dir)]
+    assert Path(words[4]).is_absolute() and words[5:8] == ["-m", "hotgp", "train"]
+    assert words[words.index("--run-dir") + 1] == str(run_dir)
+    assert words[words.index("--model-name") + 1] == "smoke.sparse-reacher.hot-gp.s0"
+    assert words[words.index("--endpoint") + 1] == "tcp/h:1"
+    assert "--resume" in words and words[-3:] == [">>", str(run_dir / "train.log"), "2>&1"]
+
+    # Without an endpoint: a placeholder that the shell refuses to run unset, and a note.
+    proc = _cli("study", str(SMOKE), *_dirs(tmp_path), "--print-commands")
+    assert proc.returncode == 0, proc.stderr
+    assert '--endpoint "${HOTGP_ENDPOINT:?' in proc.stdout
+    assert "HOTGP_ENDPOINT" in proc.stderr
+    assert not (tmp_path / "results").exists(), "--print-commands ran or copied something"
+
+
+# ---- failures, with a stand-in for `hotgp train` ---------------------------------------
+
+FAKE_TRAIN = """
+import json, sys
+from pathlib import Path
+args = sys.argv[1:]
+run_dir = Path(args[args.index("--run-dir") + 1])
+method = args[args.index("--method") + 1]
+print("fake train", method)
+(run_dir / "metrics.csv").write_text("step,eval/return,eval/success\\n0,0.5,0\\n100,1.5,1\\n")
+(run_dir / "config.json").write_text(json.dumps({"train": {}, "provenance": {}}))
+if method == "sac":
+    sys.exit(3)
+(run_dir / "summary.json").write_text(json.dumps({"seconds_per_real_step": 0.01}))
+"""
+
+
+def test_a_failed_run_is_listed_and_the_others_continue(tmp_path: Path) -> None:
+    fake = tmp_path / "fake_train.py"
+    fake.write_text(FAKE_TRAIN)
+    study = load_study(SMOKE)
+    places = Places.of(study, tmp_path / "study", tmp_path / "results", tmp_path / "report")
+    launch = Launch(endpoint="tcp/127.0.0.1:1", train_prefix=(sys.executable, str(fake)))
+    log = tmp_path / "progress.txt"
+    with log.open("w") as stream:
+        outcome = run_study(study, places, launch, jobs=2, stream=stream)
+    sac, hot = (places.run_dir(r) for r in study.runs)
+    assert [(f[0], f[1]) for f in outcome.failed] == [("sparse-reacher/sac/seed0", 3)]
+    assert outcome.finished == ["sparse-reacher/hot-gp/seed0"]
+    assert json.loads((sac / "study-status.json").read_text())["state"] == "failed"
+    assert "fake train sac" in (sac / "train.log").read_text()
+    text = log.read_text()
+    assert "FAILED   sparse-reacher/sac/seed0 (exit 3)" in text and str(sac / "train.log") in text
+    assert "2 done" not in text and "1 done, 0 running, 1 failed, 0 pending" in text
+    # Both were copied to the results; the failed one is partial (no summary.json).
+    res_sac, res_hot = (places.result_dir(r) for r in study.runs)
+    assert (res_sac / "metrics.csv").is_file() and not (res_sac / "summary.json").exists()
+    assert (res_hot / "summary.json").is_file()
+    cmd = (hot / "train.log").read_text().splitlines()[1]
+    assert "--endpoint tcp/127.0.0.1:1" in cmd and "--torch-threads 1" in cmd
+
+    # Run again: the finished run is skipped, the failed one tried again.
+    with log.open("w") as stream:
+        again = run_study(study, places, launch, jobs=2, stream=stream)
+    assert again.skipped == ["sparse-reacher/hot-gp/seed0"] and len(again.failed) == 1
+    assert json.loads((sac / "study-status.json").read_text())["attempts"] == 2
+
+
+# ---- the report, on a made-up study ----------------------------------------------------
+
+
+def _fake_run(path: Path, returns: list[float], finished: bool, **summary: Any) -> None:
+    path.mkdir(parents=True)
+    with (path / "metrics.csv").open("w") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "eval/return", "eval/return_se", "eval/success", "time/wall"])
+        for i, r in enumerate(returns):
+            w.writerow([100 * i, r, 0.0, float(r > 1), i])
+    config = {
+        "train": {"initial_exploration_steps": 150},
+        "provenance": {"commit": "0123456789abcdef", "dirty": False},
+    }
+    (path / "config.json").write_text(json.dumps(config))
+    if finished:
+        (path / "summary.json").write_text(json.dumps(summary))
+
+
+def test_report_merges_places_and_names_unfinished_seeds(tmp_path: Path) -> None:
+    spec = _spec(
+        tmp_path,
+        """
+name = "made-up"
+budgets = [100, 200]
+[defaults]
+total_steps = 200
+[[grid]]
+tasks = ["sparse-reacher"]
+methods = ["hot-gp", "sac"]
+seeds = [0, 1, 2, 3]
+""",
+    )
+    study = load_study(spec)
+    places = Places.of(study, tmp_path / "study", tmp_path / "results", tmp_path / "report")
+    timings = {"env": 0.001, "fit": 0.002, "rollout": 0.003, "learner": 0.004}
+    timings |= {"model_wait": 0.0005, "evaluation": 0.001, "push": 0.0001}
+    summary = {"seconds_per_real_step": 0.01, "timings_per_step": timings}
+    live, committed = places.study_dir / "runs" / "sparse-reacher", places.results_dir
+    for seed, rets in enumerate([[0, 1, 2], [0, 2, 3], [0, 1.5, 4]]):
+        _fake_run(live / "hot-gp" / f"seed{seed}", rets, True, **summary)
+    _fake_run(live / "hot-gp" / "seed3", [0, 0.5], False)  # partial, at step 100
+    # Only committed (another machine ran it) and, for seed 1, further than the live copy.
+    _fake_run(committed / "sparse-reacher" / "sac" / "seed0", [0, 0, 1], True, **summary)
+    _fake_run(committed / "sparse-reacher" / "sac" / "seed1", [0, 1, 1], True, **summary)
+    _fake_run(live / "sac" / "seed1", [0], False)
+    failed = live / "sac" / "seed2"
+    _fake_run(failed, [0], False)
+    (failed / "study-status.json").write_text(json.dumps({"state": "failed", "exit_code": 1}))
+
+    proc = _cli("study", str(spec), *_dirs(tmp_path), "--report", timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "report"
+    assert (out / "curves-sparse-reacher.png").read_bytes()[:4] == b"\x89PNG"
+    for name in ("report.md", "returns.md", "returns.csv", "runtime.md", "runtime.csv"):
+        assert (out / name).stat().st_size > 0, name
+    with (out / "returns.csv").open() as f:
+        rows = {(r["method"], r["budget"]): r for r in csv.DictReader(f)}
+    # hot-gp at 100: four seeds (the partial one had reached it); at 200 the three finished.
+    assert rows[("hot-gp", "100")]["n"] == "4" and rows[("hot-gp", "200")]["n"] == "3"
+    assert rows[("hot-gp", "200")]["not_included"] == "s3 (partial, at 100)"
+    lo, iqm, hi = (
+        float(rows[("hot-gp", "200")][k]) for k in ("return_iqm_lo", "return_iqm", "return_iqm_hi")
+    )
+    assert lo < iqm < hi and lo >= 2 and hi <= 4  # rliable's interval over seeds 2, 3, 4
+    # sac: seed 1 from the committed copy (finished), seed 2 failed, seed 3 never started.
+    assert rows[("sac", "200")]["n"] == "2"
+    assert rows[("sac", "200")]["not_included"] == "s2 (failed, at 0), s3 (not started)"
+    with (out / "runtime.csv").open() as f:
+        runtime = {r["method"]: r for r in csv.DictReader(f)}
+    assert float(runtime["hot-gp"]["learner_seconds_per_step"]) == pytest.approx(0.004)
+    assert runtime["hot-gp"]["n"] == "3" and runtime["sac"]["n"] == "2"
+    assert "| sparse-reacher | hot-gp | 200 (final) | 3 |" in proc.stdout
+    assert "s3 (partial, at 100)" in (out / "report.md").read_text()
+
+
+# ---- the real thing --------------------------------------------------------------------
+
+
+def _wait_for(predicate: Any, timeout: float, what: str, proc: subprocess.Popen[Any]) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if proc.poll() is not None:
+            pytest.fail(f"the study ended ({proc.returncode}) before {what}")
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.2)
+
+
+def _last_step(run_dir: Path) -> int:
+    try:
+        with (run_dir / "metrics.csv").open() as f:
+            return max((int(r["step"]) for r in csv.DictReader(f)), default=-1)
+    except (OSError, KeyError, ValueError):
+        return -1  # not there yet, or caught mid-write
+
+
+def test_smoke_study_killed_and_resumed_then_reported(tmp_path: Path) -> None:
+    from service_helpers import hotgpd_binary
+
+    env = {**os.environ, "HOTGPD": str(hotgpd_binary())}
+    args = [sys.executable, "-m", "hotgp", "study", str(SMOKE), *_dirs(tmp_path), "--jobs", "1"]
+    study = load_study(SMOKE)
+    places = Places.of(study, tmp_path / "study", tmp_path / "results", tmp_path / "report")
+    sac, hot = (places.run_dir(r) for r in study.runs)
+
+    # One run at a time: kill the whole process group (study, hotgpd, the running run)
+    # once SAC has finished and HOT-GP has checkpointed and evaluated at step 100.
+    proc = subprocess.Popen(
+        args,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        _wait_for(lambda: (sac / "summary.json").exists(), 300, "SAC finished", proc)
+        _wait_for(lambda: _last_step(hot) >= 100, 300, "HOT-GP at step 100", proc)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert not (hot / "summary.json").exists(), "HOT-GP finished before the kill"
+    sac_mtime = (sac / "summary.json").stat().st_mtime_ns
+    sac_log = (sac / "train.log").read_bytes()
+
+    done = subprocess.run(args, env=env, capture_output=True, text=True, timeout=600, check=False)
+    assert done.returncode == 0, done.stderr[-4000:]
+    assert "1 finished now, 1 before" in done.stderr
+    assert (sac / "summary.json").stat().st_mtime_ns == sac_mtime, "SAC ran again"
+    assert (sac / "train.log").read_bytes() == sac_log, "SAC's log was appended"
+    assert (hot / "summary.json").is_file()
+    log = (hot / "train.log").read_text()
+    assert log.count("==== hotgp study smoke") == 2
+    assert "resuming" in log.split("==== hotgp study smoke")[2], log[-3000:]
+    with (hot / "metrics.csv").open() as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [0, 100, 200]
+    assert (places.study_dir / "hotgpd-data").is_dir()
+
+    # The committed copies, without checkpoints or TensorBoard files.
+    for run in study.runs:
+        res = places.result_dir(run)
+        assert (res / "summary.json").is_file() and (res / "metrics.csv").is_file()
+        assert not (res / "checkpoint").exists() and not (res / "tb").exists()
+    assert (places.result_dir(study.runs[1]) / "refits.csv").is_file()
+
+    # The report written at the end of the study.
+    out = tmp_path / "report"
+    assert (out / "curves-sparse-reacher.png").read_bytes()[:4] == b"\x89PNG"
+    with (out / "returns.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["method"], r["budget"], r["n"]) for r in rows} == {
+        (m, b, "1") for m in ("sac", "hot-gp") for b in ("100", "200")
+    }
+    with (out / "runtime.csv").open() as f:
+        runtime = {r["method"]: r for r in csv.DictReader(f)}
+    assert set(runtime) == {"sac", "hot-gp"}
+    assert float(runtime["hot-gp"]["fit_seconds_per_step"]) > 0
+    assert float(runtime["sac"]["seconds_per_real_step"]) > 0
+    assert "| sparse-reacher | hot-gp | 200 (final) | 1 |" in done.stdout
