@@ -348,7 +348,10 @@ def plot_task(task: str, by_label: Mapping[str, Sequence[RunData]], path: Path, 
                 ax.plot([], [], color=color, lw=1.8, label=legend)
         ax.set_ylabel("evaluation return" if metric == "return" else "evaluation success rate")
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7, loc="best")
+    if any(with_data.values()):
+        axes[0, 0].legend(fontsize=7, loc="best")
+    else:
+        axes[0, 0].text(0.5, 0.5, "no evaluations yet", ha="center", transform=axes[0, 0].transAxes)
     axes[0, 0].set_title(title, fontsize=10)
     explorations = {r.exploration_steps for rs in with_data.values() for r in rs} - {None}
     after = (

@@ -79,6 +79,8 @@ INTERRUPTED_CODES = frozenset({130, -signal.SIGINT, -signal.SIGTERM, -signal.SIG
 """Exit codes of a run that was stopped rather than failed (it resumes next time)."""
 ENDPOINT_PLACEHOLDER = '"${HOTGP_ENDPOINT:?set HOTGP_ENDPOINT to the locator of hotgpd}"'
 POLL_SECONDS = 0.5
+SYNC_SECONDS = 300.0
+"""How often the running runs' partial files are copied to the committed results."""
 STOP_GRACE_SECONDS = 10.0
 """After an interrupt: seconds a run gets to stop by itself before the next signal."""
 
@@ -616,6 +618,7 @@ class Pool:
         self.progress = ProgressLine(stream)
         self.running: list[_Job] = []
         self.rate_steps = 0
+        self.synced = time.monotonic()
         self.rate_seconds = 0.0
 
     def run(self, runs: Sequence[Run], outcome: Outcome) -> None:
@@ -627,6 +630,10 @@ class Pool:
                     self._start(queue.pop(0))
                 for job in [j for j in self.running if j.proc.poll() is not None]:
                     self._ended(job, outcome)
+                if time.monotonic() - self.synced > SYNC_SECONDS:
+                    for job in self.running:  # partial results, committed as they come
+                        sync_results(_only(self.study, job.run), self.places)
+                    self.synced = time.monotonic()
                 self._show(queue, outcome)
                 time.sleep(POLL_SECONDS)
         except (KeyboardInterrupt, _Stop) as exc:
@@ -740,9 +747,14 @@ def _server(
     if args.endpoint or args.zenoh_config or not needed:
         yield args.endpoint
         return
+    from hotgp.cli import CliError
     from hotgp.server import Hotgpd
 
-    with Hotgpd(args.hotgpd, data_dir=places.study_dir / "hotgpd-data") as server:
+    try:
+        hotgpd = Hotgpd(args.hotgpd, data_dir=places.study_dir / "hotgpd-data")
+    except FileNotFoundError as exc:
+        raise CliError(str(exc)) from exc
+    with hotgpd as server:
         print(f"study: hotgpd on {server.endpoint} (data: {server.data_dir})", file=stream)
         yield server.endpoint
 
