@@ -14,11 +14,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hotgp import Client
 from hotgp.config import resolve
 from hotgp.runlog import atomic_pickle
-from hotgp.train import RunOptions, train
+from hotgp.train import RunOptions, model_config, train
 from test_train_loop import SMALL_MODEL, TINY
 
 SETS: dict[str, Any] = {**TINY, "total_steps": 400, "eval_interval_steps": 100}
@@ -153,3 +154,18 @@ def test_resume_refuses_a_checkpoint_of_another_config(tmp_path: Path) -> None:
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "another config" in proc.stderr and "sac_lr" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_a_fresh_run_refuses_a_model_that_already_holds_data(tmp_path: Path, hotgpd: Any) -> None:
+    # A study that re-runs a deleted run dir must not train on top of the old transitions.
+    from hotgp.train import CheckpointError
+
+    cfg = resolve("sparse-reacher", "mean", seed=0, **{**SETS, "total_steps": 100})
+    rng = np.random.default_rng(0)
+    with Client("used", endpoint=hotgpd.endpoint, timeout=60.0) as client:
+        client.create(10, 2, model_config(cfg, SMALL_MODEL))
+        s = rng.normal(size=(5, 10))
+        client.push_transitions(s, rng.uniform(-1, 1, (5, 2)), s, np.zeros(5))
+        opts = RunOptions(run_dir=tmp_path / "run", progress=False, model_overrides=SMALL_MODEL)
+        with pytest.raises(CheckpointError, match="already holds 5 transitions"):
+            train(cfg, opts, client)

@@ -240,7 +240,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         try:
             result = train(cfg, opts, client, resume=resume)
         except CheckpointError as exc:
-            raise CliError(f"cannot resume {run_dir}: {exc}") from exc
+            raise CliError(f"{run_dir}: {exc}") from exc
     print(
         f"{cfg.method} on {cfg.task}, seed {cfg.seed}: return {result.initial_return:.3f} at "
         f"step 0, final {result.final_return:.3f} (best {result.best_return:.3f}, "

@@ -354,7 +354,8 @@ class RunResult:
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be resumed (other config, format, or server state)."""
+    """A run that cannot go on from where it is: a checkpoint of another config or format,
+    or a server model whose state does not match the run's."""
 
 
 class Trainer:
@@ -620,9 +621,15 @@ class Trainer:
             if state is None:
                 self.explore()
                 if self.client is not None:
-                    self.client.create(
+                    status = self.client.create(
                         self.spec.obs_dim, self.spec.act_dim, model_config(c, opts.model_overrides)
                     )
+                    if getattr(status, "num_transitions", 0):
+                        raise CheckpointError(
+                            f"server model {self.client.model!r} already holds "
+                            f"{status.num_transitions} transitions and this run starts afresh: "
+                            "name another model, or delete this one (hotgp models delete)"
+                        )
                 self._open_bar()
                 self.after_step()  # step 0: the first refit, the first evaluation
             else:
