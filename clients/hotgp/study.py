@@ -311,6 +311,9 @@ def load_study(path: str | Path) -> Study:
             runs.append(run)
     if errors:
         raise SpecError(_errors(path, _dedupe(errors)))
+    # Seed-major order: every method's seed 0 runs before any seed 1, so a study that stops
+    # early still holds a comparison of every method (the sort is stable within a seed).
+    runs.sort(key=lambda r: r.seed)
     return Study(
         name=name,
         description=description,
