@@ -165,6 +165,16 @@ def test_cli_rejects_unknown_config_key() -> None:
     assert "unknown config key" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_set_types_values_by_their_config_field() -> None:
+    from hotgp.cli import CliError, parse_sets
+
+    got = parse_sets(["learner=sbx", "initial_exploration=random", "total_steps=1_000"])
+    assert got == {"learner": "sbx", "initial_exploration": "random", "total_steps": 1000}
+    assert parse_sets(["gp_lr=none", "q_lo_end=0.5"]) == {"gp_lr": None, "q_lo_end": 0.5}
+    with pytest.raises(CliError, match=r"choose one of \['sb3', 'sbx'\]"):
+        parse_sets(["learner=jax"])
+
+
 def test_model_set_builds_nested_json_overrides() -> None:
     from hotgp.cli import parse_model_sets
 

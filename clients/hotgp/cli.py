@@ -102,6 +102,10 @@ def parse_model_sets(items: Sequence[str]) -> dict[str, Any]:
 
 
 def _coerce(raw: str, tp: Any, key: str) -> Any:
+    if typing.get_origin(tp) is typing.Literal:
+        if raw in typing.get_args(tp):
+            return raw
+        raise CliError(f"--set {key}={raw!r}: choose one of {list(typing.get_args(tp))}")
     args = typing.get_args(tp)
     if raw.lower() in ("none", "null") and type(None) in args:
         return None
