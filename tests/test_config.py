@@ -85,6 +85,11 @@ def test_method_mapping() -> None:
     assert resolve("pusher", "hot-gp-sample-state").sample_state is True
     assert resolve("pusher", "hucrl", hucrl_mode="eta").rule == "hucrl"
     assert resolve("pusher", "ppo").eval_episodes == resolve("pusher", "mbpo").eval_episodes == 20
+    # Model-free SAC explores with its policy's samples; model-based methods act greedily in
+    # the real env (the reference), exploring through the model's optimism.
+    assert resolve("pusher", "sac").real_actions == "sample"
+    assert resolve("pusher", "hot-gp").real_actions == resolve("pusher", "mbpo").real_actions
+    assert resolve("pusher", "mbpo").real_actions == "mean"
 
 
 def test_rule_params_follow_the_schedule() -> None:

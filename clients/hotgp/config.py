@@ -138,7 +138,7 @@ class MethodSpec:
     rule: str | None
     """Server rule name (``hotgp.proto`` ``Rule`` oneof field), None for model-free."""
     fixed_params: Mapping[str, Any] = field(default_factory=dict)
-    """Rule parameters that define the method (e.g. ``sample_state``)."""
+    """Config values that define the method (e.g. ``sample_state``); overrides win."""
     uses_q_lo: bool = False
     """Whether the rule takes the q_lo/q_hi percentile band (and so the schedule)."""
 
@@ -175,7 +175,16 @@ METHODS: dict[str, MethodSpec] = {
         # "hucrl" resolves to hucrl_search (the reference's approximation) unless
         # hucrl_mode="eta", which needs the learner to output the hallucination eta.
         MethodSpec(name="hucrl", algorithm="sac", model_kind="gp", rule="hucrl_search"),
-        MethodSpec(name="sac", algorithm="sac", model_kind=None, rule=None),
+        # Model-free SAC explores with its stochastic policy, as SAC is defined; the
+        # model-based methods keep the reference's mean actions (their exploration is the
+        # model's optimism). The reference's own SAC baseline loop is not described.
+        MethodSpec(
+            name="sac",
+            algorithm="sac",
+            model_kind=None,
+            rule=None,
+            fixed_params={"real_actions": "sample"},
+        ),
         MethodSpec(name="ppo", algorithm="ppo", model_kind=None, rule=None),
     )
 }
@@ -206,7 +215,8 @@ class TrainConfig:
     initial_exploration: Literal["policy", "random"] = "policy"
     """Reference: the untrained policy's stochastic actions, not uniform random ones."""
     real_actions: Literal["mean", "sample"] = "mean"
-    """Reference quirk kept as default: the real env is stepped with SAC's mean action."""
+    """Reference quirk kept for the model-based methods: the real env is stepped with SAC's
+    mean action. Model-free ``sac`` samples (see :data:`METHODS`)."""
 
     # ---- model refits and imagined rollouts -----------------------------------------
     refit_every: int = 250
