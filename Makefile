@@ -5,7 +5,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop quality clean
+.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-learner quality clean
 
 $(STAMP): requirements-dev.txt clients/requirements-tasks.txt clients/pyproject.toml
 	python3 -m venv .venv
@@ -59,6 +59,13 @@ bench-service: setup
 # What the model costs the training loop: HOT-GP vs model-free SAC per real step.
 bench-loop: setup
 	$(PY) bench/loop_overhead.py --out runs/loop_overhead.json
+
+# SB3 SAC vs SBX SAC: gradient steps/s in interleaved rounds (1 and 2 threads), achieved
+# GFLOP/s against a float32 GEMM, then the whole loop per real step through the CLI.
+bench-learner: setup
+	mkdir -p runs
+	$(PY) bench/learner_bench.py --out runs/bench_learner.json
+	$(PY) bench/learner_bench.py --loop --out runs/bench_learner_loop.json
 
 # Model quality on Reacher-v5 and HalfCheetah-v5 vs a skilled GPyTorch user.
 quality: setup

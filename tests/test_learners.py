@@ -279,8 +279,9 @@ def test_hallucinated_control_widens_the_actions(backend: str) -> None:
 
 
 def test_unknown_backend_and_foreign_state_are_rejected(env: gym.Env) -> None:
+    bad: Any = "cleanrl"
     with pytest.raises(ValueError, match="unknown learner"):
-        make_learner(dataclasses.replace(_cfg("sb3"), learner="cleanrl"), env)  # type: ignore[arg-type]
+        make_learner(dataclasses.replace(_cfg("sb3"), learner=bad), env)
     sb3 = make_learner(_cfg("sb3"), env)
     sbx = make_learner(_cfg("sbx"), env)
     with pytest.raises(ValueError, match="not 'sbx'"):

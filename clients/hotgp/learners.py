@@ -2,8 +2,12 @@
 
 The training loop owns the replay buffers and the schedule; a :class:`Learner` only takes
 gradient steps on whatever buffer it is handed, acts, and saves and restores its state.
-:func:`make_learner` builds either backend with the same hyperparameters, the ones
-``_make_sac`` in :mod:`hotgp.train` gives SB3.
+:func:`make_learner` builds either backend from the same ``TrainConfig`` fields: learning
+rate, batch size, tau, gamma, automatic entropy tuning from ``sac_initial_alpha``, the
+target entropy, the target-update interval, two ReLU hidden layers of ``sac_hidden_size``
+for the actor and each of the two critics, ``cfg.seed``, CPU, and a logger with no
+outputs. :meth:`Learner.train` reports SB3's own statistics (means over the call's
+gradient steps) for both backends, since SB3 exposes nothing per step.
 
 Randomness, and what a checkpoint must hold besides :meth:`Learner.state_dict`:
 
@@ -20,7 +24,7 @@ Randomness, and what a checkpoint must hold besides :meth:`Learner.state_dict`:
   RNGs and are reproducible.
 
 SBX runs its updates through :func:`_sbx_updates` (built from SBX's own ``update_critic``,
-``update_actor_and_temperature`` and ``soft_update``) instead of ``SBX.SAC.train``, for two
+``update_actor_and_temperature`` and ``soft_update``) instead of ``sbx.SAC.train``, for two
 reasons: SBX has no ``target_update_interval``, and its ``train`` draws all
 ``batch_size * gradient_steps`` rows in one ``sample`` call and slices them in order, which
 would give every gradient step of a :class:`hotgp.train.MixedBuffer` either only real or
