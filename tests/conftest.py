@@ -124,3 +124,40 @@ def hotgpd_factory(tmp_path: Path) -> Iterator[Callable[..., Any]]:
 def hotgpd(hotgpd_factory: Callable[..., Any]) -> Any:
     """A started hotgpd with a temporary data dir."""
     return hotgpd_factory()
+
+
+# ---- zenohd (the router) ------------------------------------------------------------------
+# The pinned zenohd from `make zenohd` (or $ZENOHD); a missing one fails the test.
+
+
+@pytest.fixture
+def zenohd_router() -> Iterator[Any]:
+    """A plain zenohd router on a free 127.0.0.1 port, stopped at teardown."""
+    from hotgp.server import Zenohd
+    from zenohd_helpers import zenohd_binary
+
+    with Zenohd(zenohd_binary()) as router:
+        yield router
+
+
+@pytest.fixture
+def plain_deployment(tmp_path: Path) -> Iterator[Any]:
+    """``(deployment, router)``: hotgp.deploy's plain (TCP) configs for daemons a, b, c and
+    workers 1, 2 around a router on 127.0.0.1 (prefixes hotgp and lab), and that router."""
+    from hotgp.deploy import render
+    from hotgp.server import Zenohd, free_port
+    from zenohd_helpers import zenohd_binary
+
+    port = free_port()
+    dep = render(
+        tmp_path / "deploy",
+        router_names=["127.0.0.1"],
+        router_listen="127.0.0.1",
+        hotgpds=["a", "b", "c"],
+        workers=["1", "2"],
+        prefixes=["hotgp", "lab"],
+        plain=True,
+        port=port,
+    )
+    with Zenohd(zenohd_binary(), config=dep.path("router.json5"), port=port) as router:
+        yield dep, router

@@ -1,31 +1,16 @@
-"""Router setups: hotgpd and the worker both given Zenoh config files and meeting at a
-router (a Python Zenoh session in router mode stands in for zenohd)."""
+"""Router setups: hotgpd and the worker both given Zenoh config files and meeting at a real
+zenohd router (the pinned 1.10.2 from ``make zenohd``), never connected to each other."""
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import pytest
-import zenoh
 from hotgp import Client
-from hotgp.server import Hotgpd, free_port
+from hotgp.server import Hotgpd, Zenohd
 from service_helpers import fitted_model, synthetic
-
-
-@pytest.fixture
-def router() -> Iterator[str]:
-    port = free_port()
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    session = zenoh.open(conf)
-    yield f"tcp/127.0.0.1:{port}"
-    session.close()
 
 
 def write_config(path: Path, mode: str, router: str) -> Path:
@@ -34,6 +19,7 @@ def write_config(path: Path, mode: str, router: str) -> Path:
             {
                 "mode": mode,
                 "connect": {"endpoints": [router]},
+                "listen": {"endpoints": []},
                 "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             }
         )
@@ -42,17 +28,21 @@ def write_config(path: Path, mode: str, router: str) -> Path:
 
 
 def test_worker_reaches_hotgpd_through_a_router(
-    hotgpd_factory: Callable[..., Hotgpd], router: str, tmp_path: Path
+    hotgpd_factory: Callable[..., Hotgpd], zenohd_router: Zenohd, tmp_path: Path
 ) -> None:
-    server_conf = write_config(tmp_path / "hotgpd.json5", "peer", router)
-    server = hotgpd_factory(zenoh_config=server_conf)
+    router = zenohd_router.endpoint
+    server_conf = write_config(tmp_path / "hotgpd.json5", "client", router)
     worker_conf = write_config(tmp_path / "worker.json5", "client", router)
+    # The daemon listens on nothing: the readiness probe goes through the router too.
+    hotgpd_factory(zenoh_config=server_conf, probe_config=worker_conf)
     with Client("routed", zenoh_config=worker_conf) as client:
         version, _ = fitted_model(client, n=300)
         s, a, _, _ = synthetic(20, seed=3)
         routed = client.rollout(s, a, "hot_gp", seed=2)
-    with server.client("routed") as direct_client:
-        direct = direct_client.rollout(s, a, "hot_gp", seed=2)
-    assert routed.version == direct.version == version
-    assert np.array_equal(routed.next_states, direct.next_states)
-    assert np.array_equal(routed.rewards, direct.rewards)
+    # A second worker, a peer of the router this time.
+    peer_conf = write_config(tmp_path / "peer.json5", "peer", router)
+    with Client("routed", zenoh_config=peer_conf) as peer_client:
+        again = peer_client.rollout(s, a, "hot_gp", seed=2)
+    assert routed.version == again.version == version
+    assert np.array_equal(routed.next_states, again.next_states)
+    assert np.array_equal(routed.rewards, again.rewards)

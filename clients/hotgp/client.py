@@ -250,20 +250,25 @@ class Client:
         """Send ``payload`` as is to ``operation``; return the first reply's bytes.
 
         For tests and tools that must send what the typed methods refuse to build.
-        Raises NoServerError (no reply) or ServerReplyError (a Zenoh error reply).
+        Raises NoServerError (no reply) or ServerReplyError (a Zenoh error reply, or a second
+        reply: two daemons answering one key, which Zenoh's default consolidation would hide).
         """
         key = self.key(operation)
         wait = self.timeout if timeout is None else float(timeout)
         started = time.monotonic()
         try:
-            replies = self._session.get(key, payload=payload, timeout=wait)
+            replies = self._session.get(
+                key, payload=payload, timeout=wait, consolidation=zenoh.ConsolidationMode.NONE
+            )
             reply = replies.recv()
         except zenoh.ZError as exc:
             elapsed = time.monotonic() - started
             why = (
                 f"nothing answered within the {wait:g} s timeout"
                 if elapsed >= 0.95 * wait
-                else f"no queryable answered (the query ended after {elapsed:.3f} s)"
+                else f"no hotgpd owns this key, or access control keeps it from this user: "
+                f"no queryable matched it (the query ended after {elapsed:.3f} s); check which "
+                f"daemon serves model {self.model!r} (--own) and the router's rules"
             )
             raise NoServerError(f"no reply to {key} via {self._where}: {why} [{exc}]") from exc
         if reply.err is not None:
@@ -280,6 +285,19 @@ class Client:
         ok = reply.ok
         if ok is None:
             raise ServerReplyError(f"{key} answered with neither a sample nor an error")
+        # The query ends right after its one reply (the channel closes); anything else that
+        # arrives, but Zenoh's own time-out, is a second answer to one key.
+        try:
+            extra = replies.recv()
+        except zenoh.ZError:
+            extra = None
+        if extra is not None and not (
+            extra.err is not None and extra.err.payload.to_bytes() == b"Timeout"
+        ):
+            raise ServerReplyError(
+                f"{key} got more than one reply: two hotgpd daemons own it (overlapping --own), "
+                f"or something else answers under the prefix"
+            )
         return ok.payload.to_bytes()
 
     def call(

@@ -6,14 +6,20 @@
 
 The binary is the ``binary`` argument, else ``$HOTGPD``, else ``target/release/hotgpd`` in
 the repository this package lives in (``make setup`` builds it). The server listens on a
-free loopback port; startup waits until it answers a status query (``UNKNOWN_MODEL`` for
-a model that does not exist means it is serving). Leaving the ``with`` block, also on an
-exception, sends SIGTERM and, after ``stop_grace`` seconds, SIGKILL.
+free loopback port; startup waits until it answers its health query
+(``@hotgpd/<instance>/health``, declared once the model queryables are). Leaving the
+``with`` block, also on an exception, sends SIGTERM and, after ``stop_grace`` seconds,
+SIGKILL.
+
+``Zenohd`` does the same for the zenohd router (``make zenohd`` installs the pinned one;
+``$ZENOHD`` overrides), on a free loopback port with a config it writes, or one given.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -24,13 +30,30 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
 
-from hotgp.client import Client
-from hotgp.errors import HotGpError, NoServerError
+import zenoh
+
+from hotgp.client import Client, client_config
 
 REPO_ROOT = Path(__file__).resolve().parent.parent.parent
 DEFAULT_BINARY = REPO_ROOT / "target" / "release" / "hotgpd"
-PROBE_MODEL = "__hotgpd_probe__"
-"""A model name that never exists: its status answers UNKNOWN_MODEL once the server serves."""
+DEFAULT_ZENOHD = REPO_ROOT / ".tools" / "zenohd" / "bin" / "zenohd"
+ZENOH_VERSION = "1.10.2"
+"""The zenoh version of everything here (workspace, eclipse-zenoh, zenohd)."""
+
+
+def health_key(instance: str) -> str:
+    """The key of a daemon's health queryable (``*``: every daemon)."""
+    return f"@hotgpd/{instance}/health"
+
+
+def ask_health(
+    conf: zenoh.Config, instance: str = "*", timeout: float = 2.0
+) -> list[dict[str, Any]]:
+    """Every health reply to ``@hotgpd/<instance>/health`` within ``timeout`` seconds;
+    raises zenoh.ZError when the session cannot open."""
+    with zenoh.open(conf) as session:
+        replies = session.get(health_key(instance), timeout=timeout)
+        return [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
 
 
 def find_binary(binary: str | Path | None = None) -> Path:
@@ -77,6 +100,11 @@ class Hotgpd:
         key_prefix: ``--key-prefix``.
         zenoh_config: ``--zenoh-config`` file, if given (then ``endpoint`` is only a guess).
         log: ``--log`` level.
+        own: ``--own`` patterns (default: none, i.e. everything under ``key_prefix``).
+        instance: ``--instance`` (default: a random name, so the readiness probe asks
+            this daemon and no other).
+        probe_config: a Zenoh config file for the readiness probe (a router setup where
+            the daemon does not listen itself); default: straight to ``endpoint``.
         extra_args: more command-line arguments.
         startup_timeout: seconds to wait until the server answers.
         stop_grace: seconds between SIGTERM and SIGKILL on stop.
@@ -92,6 +120,9 @@ class Hotgpd:
         key_prefix: str = "hotgp",
         zenoh_config: str | Path | None = None,
         log: str = "info",
+        own: Sequence[str] = (),
+        instance: str | None = None,
+        probe_config: str | Path | None = None,
         extra_args: Sequence[str] = (),
         startup_timeout: float = 30.0,
         stop_grace: float = 10.0,
@@ -105,6 +136,9 @@ class Hotgpd:
         self.log_path = Path(self._tmp.name) / "hotgpd.log"
         self.startup_timeout = startup_timeout
         self.stop_grace = stop_grace
+        self.instance = instance or f"t{secrets.token_hex(6)}"
+        self.probe_config = probe_config
+        self.own = list(own)
         self.args = [
             str(self.binary),
             "--listen",
@@ -115,7 +149,11 @@ class Hotgpd:
             key_prefix,
             "--log",
             log,
+            "--instance",
+            self.instance,
         ]
+        for pattern in self.own:
+            self.args += ["--own", pattern]
         if max_batch is not None:
             self.args += ["--max-batch", str(max_batch)]
         if zenoh_config is not None:
@@ -145,31 +183,33 @@ class Hotgpd:
             raise
         return self
 
+    def _probe_conf(self) -> zenoh.Config:
+        if self.probe_config is not None:
+            return zenoh.Config.from_file(str(self.probe_config))
+        return client_config(self.endpoint)
+
+    def health(self, timeout: float = 2.0) -> dict[str, Any] | None:
+        """This daemon's health reply (instance, zid, owns, models, version), or None."""
+        try:
+            replies = ask_health(self._probe_conf(), self.instance, timeout)
+        except zenoh.ZError:
+            return None
+        return replies[0] if replies else None
+
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.startup_timeout
-        last: Exception | None = None
         while time.monotonic() < deadline:
             if self._proc is not None and self._proc.poll() is not None:
                 raise RuntimeError(
                     f"hotgpd exited with {self._proc.returncode} during startup:\n{self.log_tail()}"
                 )
-            try:
-                with self.client(PROBE_MODEL, timeout=2.0) as probe:
-                    probe.status()
-            except NoServerError as exc:
-                last = exc
-                time.sleep(0.05)
-                continue
-            except HotGpError as exc:
-                if exc.code == "UNKNOWN_MODEL" and self.running():
-                    return
-                raise RuntimeError(
-                    f"hotgpd answered the readiness probe with {exc}:\n{self.log_tail()}"
-                ) from exc
-            raise RuntimeError(f"hotgpd reports a status for the probe model {PROBE_MODEL!r}")
+            if self.health(timeout=1.0) is not None and self.running():
+                return
+            time.sleep(0.05)
         raise RuntimeError(
-            f"hotgpd did not answer on {self.endpoint} within {self.startup_timeout} s "
-            f"({last}):\n{self.log_tail()}"
+            f"hotgpd (instance {self.instance}) did not answer its health query via "
+            f"{self.probe_config or self.endpoint} within {self.startup_timeout} s:\n"
+            f"{self.log_tail()}"
         )
 
     def stop(self) -> int | None:
@@ -248,3 +288,155 @@ class Hotgpd:
         return (
             f"Hotgpd(endpoint={self.endpoint!r}, data_dir={str(self.data_dir)!r}, pid={self.pid})"
         )
+
+
+def find_zenohd(binary: str | Path | None = None) -> Path:
+    """The zenohd to run: ``binary``, else ``$ZENOHD``, else ``.tools/zenohd/bin/zenohd``
+    (``make zenohd``); FileNotFoundError saying how to get it if missing."""
+    if binary is not None:
+        path, origin = Path(binary), "the binary argument"
+    elif os.environ.get("ZENOHD"):
+        path, origin = Path(os.environ["ZENOHD"]), "ZENOHD"
+    else:
+        path, origin = DEFAULT_ZENOHD, "the default path"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"zenohd not found at {path} ({origin}): run `make zenohd` (zenohd {ZENOH_VERSION} "
+            f"from crates.io into .tools/zenohd), or set ZENOHD to the binary"
+        )
+    return path
+
+
+def zenohd_version(binary: Path) -> str:
+    """``zenohd --version``'s output (e.g. ``zenohd v1.10.2 built with rustc ...``)."""
+    proc = subprocess.run([str(binary), "--version"], capture_output=True, text=True, check=False)
+    return (proc.stdout or proc.stderr).strip()
+
+
+def router_config(port: int, host: str = "127.0.0.1") -> dict[str, Any]:
+    """A plain zenohd config: router mode on tcp/``host``:``port``, scouting off."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [f"tcp/{host}:{port}"]},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+
+
+class Zenohd:
+    """A zenohd router child process.
+
+    Args:
+        binary: path of zenohd (default: ``$ZENOHD``, then ``.tools/zenohd/bin/zenohd``).
+        config: a config file to run with; default: :func:`router_config` on a free
+            loopback port, written to a temporary directory.
+        port: the TCP port clients connect to (default: a free one; with ``config``,
+            the port that config listens on).
+        host: the address the port is checked on.
+        command_prefix: prepended to the command line (e.g. ``ip netns exec NS``).
+        startup_timeout: seconds to wait until the port accepts connections.
+    """
+
+    def __init__(
+        self,
+        binary: str | Path | None = None,
+        *,
+        config: str | Path | None = None,
+        port: int | None = None,
+        host: str = "127.0.0.1",
+        command_prefix: Sequence[str] = (),
+        startup_timeout: float = 20.0,
+    ) -> None:
+        self.binary = find_zenohd(binary)
+        self._tmp = tempfile.TemporaryDirectory(prefix="zenohd-")
+        self.host = host
+        self.port = port if port is not None else free_port(host)
+        if config is None:
+            config = Path(self._tmp.name) / "router.json5"
+            config.write_text(json.dumps(router_config(self.port, host), indent=2))
+        self.config = Path(config)
+        self.endpoint = f"tcp/{host}:{self.port}"
+        self.log_path = Path(self._tmp.name) / "zenohd.log"
+        self.startup_timeout = startup_timeout
+        self.command_prefix = list(command_prefix)
+        self.args = [*command_prefix, str(self.binary), "-c", str(self.config)]
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._log_file: Any = None
+
+    def start(self) -> Self:
+        """Start zenohd and wait until its port accepts connections."""
+        if self._proc is not None:
+            raise RuntimeError("already started")
+        self._log_file = open(self.log_path, "ab")  # noqa: SIM115 (closed in stop)
+        env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
+        self._proc = subprocess.Popen(
+            self.args,
+            stdout=self._log_file,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+        )
+        deadline = time.monotonic() + self.startup_timeout
+        while time.monotonic() < deadline:
+            if self._proc.poll() is not None:
+                tail = self.log_tail()
+                self.stop()
+                raise RuntimeError(f"zenohd exited with {self._proc.returncode}:\n{tail}")
+            if self._accepts():
+                return self
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError(
+            f"zenohd did not listen on {self.host}:{self.port} in {self.startup_timeout} s:\n"
+            f"{self.log_tail()}"
+        )
+
+    def _accepts(self) -> bool:
+        if self.command_prefix:
+            # In another network namespace: try the port from there (bash's /dev/tcp).
+            probe = f"exec 3<>/dev/tcp/{self.host}/{self.port}"
+            done = subprocess.run(
+                [*self.command_prefix, "bash", "-c", probe], capture_output=True, check=False
+            )
+            return done.returncode == 0
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            sock.settimeout(0.5)
+            return sock.connect_ex((self.host, self.port)) == 0
+
+    def stop(self) -> int | None:
+        """SIGTERM, then SIGKILL after 5 s; the exit code (idempotent)."""
+        proc = self._proc
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if self._log_file is not None:
+            self._log_file.close()
+            self._log_file = None
+        return proc.returncode
+
+    def cleanup(self) -> None:
+        self.stop()
+        self._tmp.cleanup()
+
+    def log_tail(self, chars: int = 4000) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-chars:]
+        except OSError:
+            return "(no log)"
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.cleanup()

@@ -36,6 +36,8 @@ pub enum Command {
     Serve(ServeArgs),
     /// Time HotGpModel::rollout in-process on a stored model (the Zenoh overhead baseline).
     InprocBench(BenchArgs),
+    /// Ask a running hotgpd for its health (`@hotgpd/<instance>/health`); exit 0 if it answers.
+    Health(HealthArgs),
 }
 
 #[derive(Clone, Debug, Default, Args)]
@@ -62,6 +64,29 @@ pub struct ServeArgs {
     /// tracing filter, e.g. info or hotgpd=debug,zenoh=warn [default: info]
     #[arg(long)]
     pub log: Option<String>,
+    /// Serve only these models (repeatable): `<prefix>/<name|*|pattern-$*>`, or a bare name or
+    /// pattern under --key-prefix [default: <key-prefix>/*]. See `ownership`.
+    #[arg(long = "own", value_name = "PATTERN")]
+    pub own: Vec<String>,
+    /// This daemon's name in `@hotgpd/<instance>/health` [default: its Zenoh id]
+    #[arg(long)]
+    pub instance: Option<String>,
+}
+
+#[derive(Clone, Debug, Args)]
+pub struct HealthArgs {
+    /// The daemon's (or a router's) Zenoh endpoint, reached in client mode
+    #[arg(long, default_value = DEFAULT_LISTEN)]
+    pub connect: String,
+    /// A Zenoh config file instead of --connect (routers, TLS, credentials)
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// The daemon's --instance [default: any daemon that answers]
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// Seconds to wait for the answer
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout: f64,
 }
 
 #[derive(Clone, Debug, Args)]
@@ -96,6 +121,8 @@ pub struct FileConfig {
     pub max_batch: Option<usize>,
     pub key_prefix: Option<String>,
     pub log: Option<String>,
+    pub own: Option<Vec<String>>,
+    pub instance: Option<String>,
 }
 
 impl FileConfig {
@@ -114,6 +141,8 @@ pub struct Settings {
     pub max_batch: usize,
     pub key_prefix: String,
     pub log: String,
+    pub own: Vec<String>,
+    pub instance: Option<String>,
 }
 
 impl Default for Settings {
@@ -125,6 +154,8 @@ impl Default for Settings {
             max_batch: DEFAULT_MAX_BATCH,
             key_prefix: DEFAULT_KEY_PREFIX.into(),
             log: DEFAULT_LOG.into(),
+            own: Vec::new(),
+            instance: None,
         }
     }
 }
@@ -144,6 +175,11 @@ impl Settings {
             max_batch: args.max_batch.or(file.max_batch).unwrap_or(d.max_batch),
             key_prefix: args.key_prefix.clone().or(file.key_prefix).unwrap_or(d.key_prefix),
             log: args.log.clone().or(file.log).unwrap_or(d.log),
+            own: Some(args.own.clone())
+                .filter(|o| !o.is_empty())
+                .or(file.own)
+                .unwrap_or(d.own),
+            instance: args.instance.clone().or(file.instance),
         };
         s.validate()?;
         Ok(s)

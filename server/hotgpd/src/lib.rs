@@ -10,6 +10,8 @@ pub mod bench;
 pub mod config;
 pub mod error;
 pub mod fitqueue;
+pub mod health;
+pub mod ownership;
 pub mod pb;
 pub mod report;
 pub mod rules;

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Parser;
 use hotgpd::config::{Cli, Command, ServeArgs, Settings};
+use hotgpd::ownership::{DataDirLock, Ownership};
 use hotgpd::service::Service;
 use tracing_subscriber::EnvFilter;
 
@@ -32,6 +33,7 @@ fn main() -> ExitCode {
         None => serve(&cli.serve),
         Some(Command::Serve(args)) => serve(args),
         Some(Command::InprocBench(args)) => init_logging(&args.log).and_then(|()| hotgpd::bench::run(args)),
+        Some(Command::Health(args)) => init_logging("warn").and_then(|()| hotgpd::health::probe(args)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -46,6 +48,12 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     let settings = Settings::resolve(args)?;
     init_logging(&settings.log)?;
     let zenoh_config = settings.zenoh_config()?;
+    let ownership = Ownership::new(&settings.own, &settings.key_prefix)?;
+    if let Some(instance) = &settings.instance {
+        hotgpd::health::check_instance(instance)?;
+    }
+    // One writer per data dir, held until the process ends (see `ownership`).
+    let _lock = DataDirLock::acquire(&settings.data_dir)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("hotgpd")
@@ -70,10 +78,11 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             max_batch = settings.max_batch,
             "hotgpd started"
         );
-        hotgpd::server::run(
+        hotgpd::server::run_owned(
             session,
             Arc::clone(&service),
-            settings.key_prefix.clone(),
+            ownership,
+            settings.instance.clone(),
             shutdown_signal(),
         )
         .await?;

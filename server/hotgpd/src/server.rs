@@ -22,46 +22,75 @@ use zenoh::query::Query;
 use zenoh::Session;
 
 use crate::error::ServiceError;
+use crate::health;
+use crate::ownership::Ownership;
 use crate::pb;
 use crate::service::{parse_key, Op, Service};
 
 /// How long in-flight handlers may take to finish after a shutdown signal.
 pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 
-/// Serves until `shutdown` resolves, then shuts down as described in the module docs.
+/// Serves every model under `prefix` until `shutdown` resolves ([`run_owned`] with
+/// [`Ownership::whole_prefix`] and the Zenoh id as instance name).
 pub async fn run(
     session: Session,
     service: Arc<Service>,
     prefix: String,
     shutdown: impl Future<Output = ()>,
 ) -> anyhow::Result<()> {
+    run_owned(session, service, Ownership::whole_prefix(&prefix), None, shutdown).await
+}
+
+/// Serves the models `ownership` names until `shutdown` resolves, then shuts down as
+/// described in the module docs. Refuses to start when a reachable daemon owns an
+/// overlapping pattern (see [`health::refuse_overlap`]).
+pub async fn run_owned(
+    session: Session,
+    service: Arc<Service>,
+    ownership: Ownership,
+    instance: Option<String>,
+    shutdown: impl Future<Output = ()>,
+) -> anyhow::Result<()> {
     let (stop_tx, stop_rx) = watch::channel(false);
-    // One queryable per operation, plus a catch-all `<prefix>/**` that answers BAD_KEY.
-    // Exactly one of them replies to any key: an operation's queryable only when the key
-    // parses, the catch-all only when it does not (see `handle`).
+    let instance = instance.unwrap_or_else(|| session.zid().to_string());
+    health::refuse_overlap(&session, &ownership, &instance).await?;
+    // Per owned pattern, one queryable per operation plus a catch-all `<pattern>/*` that
+    // answers BAD_KEY. Exactly one of them replies to any key: an operation's queryable
+    // only when the key parses, the catch-all only when it does not (see `handle`).
     let mut queryables = Vec::new();
-    let keys = Op::ALL
-        .into_iter()
-        .map(|op| (Some(op), format!("{prefix}/*/{}", op.as_str())))
-        .chain([(None, format!("{prefix}/**"))]);
-    for (op, key) in keys {
+    for (op, prefix, key) in ownership.queryables() {
         let q = session
             .declare_queryable(key.clone())
             .await
             .map_err(|e| anyhow::anyhow!("declaring queryable {key}: {e}"))?;
         tracing::debug!(%key, "queryable declared");
-        queryables.push((op, q));
+        queryables.push((op, prefix, q));
     }
-    tracing::info!(prefix = %prefix, "serving {}/<model>/{{create,transitions,fit,rollout,status}}", prefix);
+    tracing::info!(
+        owns = ?ownership.keys(),
+        %instance,
+        "serving <pattern>/{{create,transitions,fit,rollout,status}}"
+    );
+    let health = health::serve(
+        &session,
+        Arc::clone(&service),
+        ownership.clone(),
+        instance,
+        stop_rx.clone(),
+    )
+    .await?;
+    for name in service.model_names().into_iter().filter(|m| !ownership.owns_name(m)) {
+        tracing::warn!(model = %name, "in the data dir but not owned (--own): not served");
+    }
 
-    // All queries from the five queryables, in one stream.
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Option<Op>, Query)>();
+    // All queries from the queryables, in one stream, each with its pattern's prefix.
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Option<Op>, String, Query)>();
     let mut receivers = JoinSet::new();
-    for (op, q) in &queryables {
-        let (op, handler, tx) = (*op, q.handler().clone(), tx.clone());
+    for (op, prefix, q) in &queryables {
+        let (op, prefix, handler, tx) = (*op, prefix.clone(), q.handler().clone(), tx.clone());
         receivers.spawn(async move {
             while let Ok(query) = handler.recv_async().await {
-                if tx.send((op, query)).is_err() {
+                if tx.send((op, prefix.clone(), query)).is_err() {
                     break;
                 }
             }
@@ -75,8 +104,8 @@ pub async fn run(
         tokio::select! {
             _ = &mut shutdown => break,
             next = rx.recv() => match next {
-                Some((op, query)) => {
-                    handlers.spawn(handle(Arc::clone(&service), prefix.clone(), op, query, stop_rx.clone()));
+                Some((op, prefix, query)) => {
+                    handlers.spawn(handle(Arc::clone(&service), prefix, op, query, stop_rx.clone()));
                 }
                 None => break,
             },
@@ -87,16 +116,19 @@ pub async fn run(
 
     tracing::info!(in_flight = handlers.len(), "shutting down");
     receivers.abort_all();
-    for (op, q) in queryables {
+    for (op, _, q) in queryables {
         if let Err(e) = q.undeclare().await {
             tracing::warn!(op = op.map_or("**", Op::as_str), "undeclaring queryable: {e}");
         }
     }
     // Queries taken but not yet started still get their reply.
-    while let Ok((op, query)) = rx.try_recv() {
-        handlers.spawn(handle(Arc::clone(&service), prefix.clone(), op, query, stop_rx.clone()));
+    while let Ok((op, prefix, query)) = rx.try_recv() {
+        handlers.spawn(handle(Arc::clone(&service), prefix, op, query, stop_rx.clone()));
     }
     let _ = stop_tx.send(true);
+    if let Err(e) = health.await {
+        tracing::warn!("the health task failed: {e}");
+    }
     let drained = tokio::time::timeout(SHUTDOWN_GRACE, async { while handlers.join_next().await.is_some() {} }).await;
     if drained.is_err() {
         tracing::warn!(
