@@ -29,8 +29,9 @@ Access control on the router, per authenticated user (Zenoh's ``access_control``
 * everything else is denied, and a client without credentials, or with a wrong password,
   cannot open a session with the router at all.
 
-Zenoh drops a denied message silently: a denied query gets no reply, which the client
-reports as :class:`~hotgp.errors.NoServerError` once its timeout has passed.
+Zenoh drops a denied message: a denied query gets no reply, which the client reports as
+:class:`~hotgp.errors.NoServerError` (measured with zenohd 1.10.2: at once, not after the
+time-out, since the router does not tell the client about queryables it may not reach).
 
 ``plain=True`` renders the same topology over TCP without TLS, authentication or access
 control (for a trusted network or a first try).
