@@ -11,6 +11,8 @@ never sees it.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -169,3 +171,37 @@ def test_a_worker_cannot_impersonate_the_server(secure: tuple[Deployment, Hotgpd
     finally:
         forger.close()
     assert asked == [], f"the router sent queries to the impostor: {asked}"
+
+
+def test_deploy_cli_writes_private_files_and_a_certificate_for_every_router_name(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "d"
+    done = subprocess.run(
+        [sys.executable, "-m", "hotgp.deploy", "--out", str(out), "--router", "router", "10.9.9.9",
+         "--hotgpd", "a", "--workers", "1", "2", "3", "--file-root", "/etc/hotgp"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert (out.stat().st_mode & 0o077) == 0
+    for f in [*out.glob("*.json5"), out / "users.txt", out / "router-key.pem"]:
+        assert (f.stat().st_mode & 0o077) == 0, f
+    users = dict(line.split(":", 1) for line in (out / "users.txt").read_text().splitlines())
+    assert sorted(users) == sorted(
+        ["hotgpd-a", "worker-1", "worker-2", "worker-3", "viewer", "monitor"]
+    )
+    worker = load(out / "worker-3.json5")
+    assert worker["connect"]["endpoints"] == ["tls/router:7447"]
+    assert worker["transport"]["auth"]["usrpwd"] == {
+        "user": "worker-3",
+        "password": users["worker-3"],
+    }
+    assert worker["transport"]["link"]["tls"]["root_ca_certificate"] == "/etc/hotgp/ca.pem"
+    router = load(out / "router.json5")
+    assert router["access_control"]["default_permission"] == "deny"
+    assert router["transport"]["auth"]["usrpwd"]["dictionary_file"] == "/etc/hotgp/users.txt"
+    text = subprocess.run(
+        ["openssl", "x509", "-in", str(out / "router.pem"), "-noout", "-ext", "subjectAltName"],
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    assert "DNS:router" in text and "IP Address:10.9.9.9" in text
