@@ -5,7 +5,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop quality clean zenohd docker-deploy docker-lint
+.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-router quality clean zenohd docker-deploy docker-lint
 
 $(STAMP): requirements-dev.txt clients/requirements.txt clients/requirements-tasks.txt clients/pyproject.toml
 	python3 -m venv .venv
@@ -74,6 +74,12 @@ bench: setup
 bench-service: setup
 	mkdir -p runs
 	$(PY) bench/service_bench.py --hotgpd $(CURDIR)/target/release/hotgpd --out runs/bench_service.json
+
+# Rollout throughput (1, 2, 4 workers) and latency through zenohd vs a direct connection.
+bench-router: setup zenohd
+	mkdir -p runs
+	HOTGPD=$(CURDIR)/target/release/hotgpd ZENOHD=$(ZENOHD) \
+		$(PY) bench/router_bench.py --out runs/bench_router.json
 
 # What the model costs the training loop: HOT-GP vs model-free SAC per real step.
 bench-loop: setup
