@@ -14,6 +14,12 @@
 //!   reward–state block is what the optimistic rules in [`sampling`] condition on.
 //!
 //! All GP linear algebra is `f64` (faer for kernel matrices, Cholesky and GEMM).
+//!
+//! The types most users need are re-exported here: [`HotGpModel`] (fit, predict, roll
+//! out), its [`ModelConfig`] and [`Dims`], the [`Transitions`] it fits on, the
+//! [`Prediction`] it returns, the rollout rules ([`RolloutRule`], [`Rule`],
+//! [`RewardScale`]) and [`ModelError`]. Where the model departs from the reference code,
+//! and the measurements behind each departure: `docs/model.md`.
 
 // Numerical kernels index several arrays with one loop variable; iterator chains
 // would hide the math.
@@ -37,4 +43,7 @@ pub mod variational;
 mod vexp;
 
 pub use error::ModelError;
+pub use model::{Dims, FitReport, HotGpModel, ModelConfig, ModelKind, Rollout, RolloutRule};
+pub use normalize::Transitions;
 pub use prediction::Prediction;
+pub use sampling::{RewardScale, Rule};

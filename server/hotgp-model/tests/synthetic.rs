@@ -206,3 +206,46 @@ fn constant_outputs_are_predicted_exactly_and_stay_fixed_in_rollouts() {
     let restored = HotGpModel::from_bytes(&model.to_bytes().unwrap()).unwrap();
     assert_eq!(restored.predict(s, a, 0).unwrap(), p);
 }
+
+/// Format-5 snapshots (written by the code before format 6, one per model kind, with the
+/// predictions that code made from them at four fixed inputs) still load and predict
+/// bit for bit the same.
+#[test]
+fn format_5_snapshots_still_load_and_predict_the_same() {
+    for kind in ["gp", "ensemble"] {
+        let bytes = std::fs::read(format!(
+            "{}/tests/data/snapshot_v5_{kind}.bin",
+            env!("CARGO_MANIFEST_DIR")
+        ))
+        .unwrap();
+        assert_eq!(u32::from_le_bytes(bytes[8..12].try_into().unwrap()), 5);
+        let text = std::fs::read_to_string(format!(
+            "{}/tests/data/snapshot_v5_{kind}.pred",
+            env!("CARGO_MANIFEST_DIR")
+        ))
+        .unwrap();
+        let rows: Vec<Vec<f64>> = text
+            .lines()
+            .map(|l| {
+                l.split_whitespace()
+                    .map(|w| f64::from_bits(u64::from_str_radix(w, 16).unwrap()))
+                    .collect()
+            })
+            .collect();
+        let model = HotGpModel::from_bytes(&bytes).unwrap();
+        let (d, m) = (model.dims().state, model.dims().action);
+        let n = rows[0].len() / d;
+        let s = faer::Mat::<f64>::from_fn(n, d, |i, j| rows[0][i * d + j]);
+        let a = faer::Mat::<f64>::from_fn(n, m, |i, j| rows[1][i * m + j]);
+        let p = model.predict(s.as_ref(), a.as_ref(), 9).unwrap();
+        assert_eq!(p.mean, rows[2], "{kind} mean");
+        assert_eq!(p.cov, rows[3], "{kind} covariance");
+        // Written again, it is format 6 and predicts the same.
+        let again = HotGpModel::from_bytes(&model.to_bytes().unwrap()).unwrap();
+        assert_eq!(
+            again.predict(s.as_ref(), a.as_ref(), 9).unwrap(),
+            p,
+            "{kind} after a format-6 round trip"
+        );
+    }
+}

@@ -1,7 +1,7 @@
 //! `fit-predict`: fit the full model on transitions, predict at test inputs (JSON).
 
-use hotgp_model::model::{Dims, HotGpModel, ModelConfig};
-use hotgp_model::normalize::Transitions;
+use hotgp_model::model::MeanReport;
+use hotgp_model::{Dims, FitReport, HotGpModel, ModelConfig, ModelKind, Transitions};
 use serde::{Deserialize, Serialize};
 
 use crate::io::{blocks, from_mat, read_json, to_mat, write_json};
@@ -40,10 +40,11 @@ struct Input {
 struct Output {
     mean: Vec<Vec<f64>>,
     cov: Vec<Vec<Vec<f64>>>,
+    /// The NN mean's own diagonal Gaussian (for an ensemble: the prediction's diagonal).
     nn_mean: Vec<Vec<f64>>,
     nn_var: Vec<Vec<f64>>,
     fit_seconds: f64,
-    report: hotgp_model::model::FitReport,
+    report: FitReport,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -73,8 +74,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         fit_seconds,
         report.seconds_mean,
         match &report.mean {
-            hotgp_model::model::MeanReport::Mlp(r) => r.epochs,
-            hotgp_model::model::MeanReport::Ensemble(r) => r.epochs,
+            MeanReport::Mlp(r) => r.epochs,
+            MeanReport::Ensemble(r) => r.epochs,
         },
         report.seconds_gp,
         report.gp.as_ref().map_or(0, |g| g.epochs),
@@ -83,15 +84,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let s = to_mat(&input.test.states, "test.states")?;
     let a = to_mat(&input.test.actions, "test.actions")?;
     let p = model.predict(s.as_ref(), a.as_ref(), input.seed)?;
-    let (nn_mean, nn_var) = model.predict_nn(s.as_ref(), a.as_ref())?;
     let (mean, cov) = blocks(&p);
+    let (nn_mean, nn_var) = match model.config().kind {
+        ModelKind::Gp => {
+            let (m, v) = model.predict_nn(s.as_ref(), a.as_ref())?;
+            (from_mat(m.as_ref()), from_mat(v.as_ref()))
+        }
+        // An ensemble has no separate NN mean: its own prediction is diagonal.
+        ModelKind::Ensemble => {
+            let var = cov.iter().map(|c| (0..c.len()).map(|j| c[j][j]).collect()).collect();
+            (mean.clone(), var)
+        }
+    };
     write_json(
         &args.output,
         &Output {
             mean,
             cov,
-            nn_mean: from_mat(nn_mean.as_ref()),
-            nn_var: from_mat(nn_var.as_ref()),
+            nn_mean,
+            nn_var,
             fit_seconds,
             report,
         },

@@ -109,20 +109,24 @@ fn layer_shapes(d_in: usize, d_out: usize, cfg: &MlpConfig) -> Vec<(usize, usize
     s
 }
 
-fn check_config(d_in: usize, d_out: usize, cfg: &MlpConfig) -> Result<(), ModelError> {
-    if d_in == 0 || d_out == 0 {
-        return Err(invalid("d_in/d_out", "must be positive"));
+impl MlpConfig {
+    /// Reject settings no network for `d_in` inputs and `d_out` outputs can be built or
+    /// trained with.
+    pub fn validate(&self, d_in: usize, d_out: usize) -> Result<(), ModelError> {
+        if d_in == 0 || d_out == 0 {
+            return Err(invalid("d_in/d_out", "must be positive"));
+        }
+        if self.hidden == 0 || self.layers == 0 || self.batch_size == 0 {
+            return Err(invalid("hidden/layers/batch_size", "must be positive"));
+        }
+        if self.min_logvar.partial_cmp(&self.max_logvar) != Some(std::cmp::Ordering::Less) {
+            return Err(invalid("min_logvar", "must be below max_logvar"));
+        }
+        if !(0.0..=1.0).contains(&self.nll_beta) {
+            return Err(invalid("nll_beta", "must lie in [0, 1]"));
+        }
+        Ok(())
     }
-    if cfg.hidden == 0 || cfg.layers == 0 || cfg.batch_size == 0 {
-        return Err(invalid("hidden/layers/batch_size", "must be positive"));
-    }
-    if cfg.min_logvar.partial_cmp(&cfg.max_logvar) != Some(std::cmp::Ordering::Less) {
-        return Err(invalid("min_logvar", "must be below max_logvar"));
-    }
-    if !(0.0..=1.0).contains(&cfg.nll_beta) {
-        return Err(invalid("nll_beta", "must lie in [0, 1]"));
-    }
-    Ok(())
 }
 
 /// The reference soft clamp: `lv ← max − softplus(max − lv)`, then
@@ -155,7 +159,7 @@ impl GaussianMlp {
     /// A freshly initialized network for `d_in` inputs and `d_out` outputs: weights drawn
     /// from a normal truncated at ±2σ, σ = 1/(2·√fan_in), biases 0, from `seed`.
     pub fn new(d_in: usize, d_out: usize, cfg: &MlpConfig, seed: u64) -> Result<Self, ModelError> {
-        check_config(d_in, d_out, cfg)?;
+        cfg.validate(d_in, d_out)?;
         let shapes = layer_shapes(d_in, d_out, cfg);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut params = Vec::new();
@@ -349,7 +353,7 @@ impl GaussianMlp {
     /// Rebuilds a network from [`Self::to_params`]; `cfg` must describe the same
     /// architecture (its training settings apply from now on).
     pub fn from_params(p: MlpParams, cfg: &MlpConfig) -> Result<Self, ModelError> {
-        check_config(p.d_in, p.d_out, cfg)?;
+        cfg.validate(p.d_in, p.d_out)?;
         let shapes = layer_shapes(p.d_in, p.d_out, cfg);
         if shapes != p.shapes {
             return Err(ModelError::Snapshot(format!(
