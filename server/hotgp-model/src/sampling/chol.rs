@@ -1,4 +1,5 @@
-//! Small dense Cholesky factorizations for per-point `T × T` blocks (no allocation).
+//! Small dense Cholesky factorizations and triangular products for per-point `T × T`
+//! blocks (no allocation).
 
 /// Relative jitters tried after a plain factorization fails (times the mean diagonal).
 const JITTERS: [f64; 4] = [1e-12, 1e-10, 1e-8, 1e-6];
@@ -81,6 +82,14 @@ pub(crate) fn forward_solve(l: &[f64], k: usize, x: &mut [f64]) {
             s -= l[i * k + p] * x[p];
         }
         x[i] = s / l[i * k + i];
+    }
+}
+
+/// `y += L x` for lower-triangular row-major `L` (`k × k`).
+pub(crate) fn add_lower_times(l: &[f64], k: usize, x: &[f64], y: &mut [f64]) {
+    for a in 0..k {
+        let row = &l[a * k..a * k + a + 1];
+        y[a] += row.iter().zip(x).map(|(l, x)| l * x).sum::<f64>();
     }
 }
 

@@ -3,8 +3,8 @@
 
 use rand::Rng;
 
-use super::chol::{cholesky_jittered, forward_solve};
-use super::rules::{add_lower_times, ensure_finite, validate_prediction};
+use super::check::{ensure_finite, validate_prediction};
+use super::chol::{add_lower_times, cholesky_jittered, forward_solve};
 use crate::{ModelError, Prediction};
 
 /// Reference default hallucination scale `β` (`hucrl_beta`).

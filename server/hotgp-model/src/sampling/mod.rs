@@ -36,6 +36,7 @@
 //! [`ModelError::NotPositiveDefinite`](crate::ModelError::NotPositiveDefinite). `Mean`,
 //! `HotGp` without state sampling and `OptimisticIndependent` factor nothing.
 
+mod check;
 mod chol;
 mod hucrl;
 pub mod normal;

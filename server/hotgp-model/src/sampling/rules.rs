@@ -5,7 +5,8 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::chol::cholesky_jittered;
+use super::check::{ensure_finite, validate_prediction};
+use super::chol::{add_lower_times, cholesky_jittered};
 use super::hucrl::draw_hucrl;
 use super::truncnorm::TruncStdNormal;
 use crate::{ModelError, Prediction};
@@ -116,76 +117,6 @@ pub fn draw(rule: &Rule, pred: &Prediction, eta: Option<&[f64]>, rng: &mut impl 
     Ok(out)
 }
 
-/// Shape, finiteness and variance checks shared by all rules.
-pub(crate) fn validate_prediction(pred: &Prediction) -> Result<(), ModelError> {
-    let (n, t) = (pred.n, pred.t);
-    if t == 0 {
-        return Err(ModelError::Dimension {
-            what: "prediction outputs",
-            expected: 1,
-            got: 0,
-        });
-    }
-    if pred.mean.len() != n * t {
-        return Err(ModelError::Dimension {
-            what: "prediction mean",
-            expected: n * t,
-            got: pred.mean.len(),
-        });
-    }
-    if pred.cov.len() != n * t * t {
-        return Err(ModelError::Dimension {
-            what: "prediction covariance",
-            expected: n * t * t,
-            got: pred.cov.len(),
-        });
-    }
-    ensure_finite(&pred.mean, "prediction mean")?;
-    ensure_finite(&pred.cov, "prediction covariance")?;
-    let r = t - 1;
-    for i in 0..n {
-        let c = pred.cov_of(i);
-        let srr = c[r * t + r];
-        if srr <= 0.0 {
-            return Err(ModelError::InvalidParameter {
-                name: "prediction covariance",
-                reason: format!("reward variance at point {i} is {srr:e}; it must be > 0"),
-            });
-        }
-        for j in 0..r {
-            let v = c[j * t + j];
-            if v < 0.0 {
-                return Err(ModelError::InvalidParameter {
-                    name: "prediction covariance",
-                    reason: format!("variance of state output {j} at point {i} is {v:e} < 0"),
-                });
-            }
-        }
-    }
-    Ok(())
-}
-
-/// `NonFinite { what }` unless every value is finite.
-///
-/// Branch-free and vectorizable: `x − x` is `0` for finite `x` and NaN for NaN/±∞, and NaN
-/// survives the lane sums. (This scan of `Σ` is most of the cost of the cheap rules.)
-#[allow(clippy::eq_op)] // `x - x` is the point.
-pub(crate) fn ensure_finite(v: &[f64], what: &'static str) -> Result<(), ModelError> {
-    let mut lanes = [0.0f64; 8];
-    let mut chunks = v.chunks_exact(8);
-    for c in &mut chunks {
-        for (lane, x) in lanes.iter_mut().zip(c) {
-            *lane += x - x;
-        }
-    }
-    let ok = lanes.iter().all(|l| *l == 0.0) && chunks.remainder().iter().all(|x| x.is_finite());
-    if ok {
-        Ok(())
-    } else {
-        Err(ModelError::NonFinite { what })
-    }
-}
-
 /// `y ~ N(μ, Σ)` per point: `y = μ + L ξ`, `ξ ~ N(0, I_t)`.
 fn draw_joint(pred: &Prediction, rng: &mut impl Rng) -> Result<Vec<f64>, ModelError> {
     let t = pred.t;
@@ -206,14 +137,6 @@ fn draw_joint(pred: &Prediction, rng: &mut impl Rng) -> Result<Vec<f64>, ModelEr
         add_lower_times(&l, t, &xi, &mut out[i * t..(i + 1) * t]);
     }
     Ok(out)
-}
-
-/// `y += L x` for lower-triangular row-major `L` (`k × k`).
-pub(crate) fn add_lower_times(l: &[f64], k: usize, x: &[f64], y: &mut [f64]) {
-    for a in 0..k {
-        let row = &l[a * k..a * k + a + 1];
-        y[a] += row.iter().zip(x).map(|(l, x)| l * x).sum::<f64>();
-    }
 }
 
 /// The scale multiplying `z` in the reward draw.

@@ -674,12 +674,12 @@ fn timing() {
 fn finiteness_scan_catches_every_position() {
     for len in 0..20 {
         let v = vec![1.5; len];
-        assert!(rules::ensure_finite(&v, "v").is_ok());
+        assert!(check::ensure_finite(&v, "v").is_ok());
         for pos in 0..len {
             for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
                 let mut w = v.clone();
                 w[pos] = bad;
-                assert_eq!(rules::ensure_finite(&w, "v"), Err(ModelError::NonFinite { what: "v" }));
+                assert_eq!(check::ensure_finite(&w, "v"), Err(ModelError::NonFinite { what: "v" }));
             }
         }
     }

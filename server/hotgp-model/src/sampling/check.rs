@@ -1,0 +1,74 @@
+//! Input and output checks shared by every rule: shapes, finiteness and variances of a
+//! prediction, finiteness of what a rule draws.
+
+use crate::{ModelError, Prediction};
+
+/// Shape, finiteness and variance checks shared by all rules.
+pub(crate) fn validate_prediction(pred: &Prediction) -> Result<(), ModelError> {
+    let (n, t) = (pred.n, pred.t);
+    if t == 0 {
+        return Err(ModelError::Dimension {
+            what: "prediction outputs",
+            expected: 1,
+            got: 0,
+        });
+    }
+    if pred.mean.len() != n * t {
+        return Err(ModelError::Dimension {
+            what: "prediction mean",
+            expected: n * t,
+            got: pred.mean.len(),
+        });
+    }
+    if pred.cov.len() != n * t * t {
+        return Err(ModelError::Dimension {
+            what: "prediction covariance",
+            expected: n * t * t,
+            got: pred.cov.len(),
+        });
+    }
+    ensure_finite(&pred.mean, "prediction mean")?;
+    ensure_finite(&pred.cov, "prediction covariance")?;
+    let r = t - 1;
+    for i in 0..n {
+        let c = pred.cov_of(i);
+        let srr = c[r * t + r];
+        if srr <= 0.0 {
+            return Err(ModelError::InvalidParameter {
+                name: "prediction covariance",
+                reason: format!("reward variance at point {i} is {srr:e}; it must be > 0"),
+            });
+        }
+        for j in 0..r {
+            let v = c[j * t + j];
+            if v < 0.0 {
+                return Err(ModelError::InvalidParameter {
+                    name: "prediction covariance",
+                    reason: format!("variance of state output {j} at point {i} is {v:e} < 0"),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `NonFinite { what }` unless every value is finite.
+///
+/// Branch-free and vectorizable: `x − x` is `0` for finite `x` and NaN for NaN/±∞, and NaN
+/// survives the lane sums. (This scan of `Σ` is most of the cost of the cheap rules.)
+#[allow(clippy::eq_op)] // `x - x` is the point.
+pub(crate) fn ensure_finite(v: &[f64], what: &'static str) -> Result<(), ModelError> {
+    let mut lanes = [0.0f64; 8];
+    let mut chunks = v.chunks_exact(8);
+    for c in &mut chunks {
+        for (lane, x) in lanes.iter_mut().zip(c) {
+            *lane += x - x;
+        }
+    }
+    let ok = lanes.iter().all(|l| *l == 0.0) && chunks.remainder().iter().all(|x| x.is_finite());
+    if ok {
+        Ok(())
+    } else {
+        Err(ModelError::NonFinite { what })
+    }
+}
