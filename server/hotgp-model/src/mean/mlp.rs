@@ -9,10 +9,10 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::adam::Adam;
 use super::matmul::clear_upper_registers;
 use super::ops::{Linear, Silu, SoftClamp};
 use super::MlpConfig;
+use crate::optim::Adam;
 use crate::ModelError;
 
 /// Most rows per forward pass in [`GaussianMlp::predict`].
@@ -176,7 +176,7 @@ impl GaussianMlp {
             }
             params.extend(std::iter::repeat_n(0.0, fo));
         }
-        let adam = Adam::new(params.len());
+        let adam = Adam::new(params.len(), cfg.lr);
         Self::assemble(cfg.clone(), d_in, d_out, shapes, params, adam)
     }
 
@@ -344,8 +344,8 @@ impl GaussianMlp {
             d_out: self.d_out,
             shapes: self.shapes.clone(),
             weights: self.params.clone(),
-            adam_m: self.adam.m.clone(),
-            adam_v: self.adam.v.clone(),
+            adam_m: self.adam.moments().0.to_vec(),
+            adam_v: self.adam.moments().1.to_vec(),
             adam_step: self.adam.step,
         }
     }
@@ -371,11 +371,7 @@ impl GaussianMlp {
                 return Err(ModelError::Snapshot(format!("{what} has {len} values, expected {n}")));
             }
         }
-        let adam = Adam {
-            m: p.adam_m,
-            v: p.adam_v,
-            step: p.adam_step,
-        };
+        let adam = Adam::from_moments(p.adam_m, p.adam_v, p.adam_step, cfg.lr);
         Self::assemble(cfg.clone(), p.d_in, p.d_out, shapes, p.weights, adam)
     }
 }

@@ -6,21 +6,15 @@
 //! * [`GaussianEnsemble`]: bootstrap ensemble of [`GaussianMlp`]s with elites and the
 //!   "random elite per row" propagation of MBPO.
 //!
-//! Speed and threads (measured on this 2-core machine, see `examples/mlp_bench.rs`):
-//!
-//! * candle's own matmul takes its thread count from `RAYON_NUM_THREADS` (else the
-//!   physical core count) on every call, a process-wide setting, and its element-wise
-//!   kernels hand tensors of ≥ 64k values to a spinning pool of their own, sized once.
-//!   We use neither: every product goes through fused custom ops (`ops.rs`: linear layer
-//!   with bias, SiLU, soft clamp, each with its backward) that call faer's GEMM with a
-//!   per-call `faer::Par`. Training steps run `Par::Seq` on the calling thread;
-//!   prediction splits the rows into chunks of ≤ 256 (below the 64k threshold) and
-//!   spreads the chunks over the global rayon pool. No global state is touched.
-//! * The AVX-512 GEMM kernels return with the upper vector-register state dirty, which
-//!   made every later libm `exp` of the same thread ~50× slower; the ops issue
-//!   `vzeroupper` after each GEMM.
+//! Threads: every product goes through fused custom ops (`ops.rs`: linear layer with
+//! bias, SiLU, soft clamp, each with its backward) that call faer's GEMM with a per-call
+//! `faer::Par`, because candle's own matmul and large element-wise kernels take their
+//! thread counts from process-wide settings. Training steps run `Par::Seq` on the calling
+//! thread; prediction splits the rows into chunks of ≤ 256 and spreads them over the
+//! global rayon pool. The AVX-512 GEMM kernels leave the upper vector registers dirty,
+//! which slows every later libm `exp` on that thread, so the ops issue `vzeroupper` after
+//! each GEMM. Measurements: `docs/model.md` ("Speed") and `examples/mlp_bench.rs`.
 
-mod adam;
 pub mod ensemble;
 mod matmul;
 pub mod mlp;
@@ -58,9 +52,9 @@ pub struct MlpConfig {
     pub min_rel_improvement: f64,
     /// Safety cap on the number of epochs of one fit.
     pub max_epochs: usize,
-    /// β of the β-NLL loss (0: plain heteroscedastic NLL). With β = 0 on Reacher-v5 the
-    /// network leaves 6 of 9 varying outputs unlearned (held-out RMSE ≈ their std) and
-    /// early stopping ends the fit at epoch 20; β = 0.5 brings them to 2–13% of their std.
+    /// β of the β-NLL loss (0: plain heteroscedastic NLL; Seitzer et al., 2022): each
+    /// point's NLL is weighted by `stop_gradient(σ²)^β`, so an output the network first
+    /// explains as noise is still learned (`docs/model.md`, "β-NLL mean").
     pub nll_beta: f64,
 }
 

@@ -205,8 +205,7 @@ impl GaussianMlp {
         rows: &[usize],
     ) -> Result<f64, ModelError> {
         let (loss, grad) = self.batch_loss_and_grad(x, y, rows)?;
-        self.adam
-            .update(&mut self.params, &grad, self.cfg.lr, self.cfg.weight_decay);
+        self.adam.step_decayed(&mut self.params, &grad, self.cfg.weight_decay);
         Ok(loss)
     }
 

@@ -1,86 +1,5 @@
-//! Optimizers over a flat parameter vector.
-//!
-//! * Adam (Kingma & Ba, 2015), as in PyTorch: bias-corrected moments, `eps` added to the
-//!   root of the second moment, no weight decay. Used for minibatch (stochastic) fits.
-//! * L-BFGS (Nocedal & Wright, 2006, Alg. 7.4, two-loop recursion) for deterministic
-//!   full-batch objectives, where it needs far fewer gradient evaluations than Adam.
-
-use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
-
-/// Adam state; it persists across fits so warm starts keep their moments.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Adam {
-    /// Learning rate.
-    pub lr: f64,
-    /// First-moment decay.
-    pub beta1: f64,
-    /// Second-moment decay.
-    pub beta2: f64,
-    /// Denominator guard.
-    pub eps: f64,
-    /// Steps taken.
-    pub step: u64,
-    m: Vec<f64>,
-    v: Vec<f64>,
-}
-
-impl Adam {
-    /// Fresh state for `n` parameters.
-    pub fn new(n: usize, lr: f64) -> Self {
-        Self {
-            lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            step: 0,
-            m: vec![0.0; n],
-            v: vec![0.0; n],
-        }
-    }
-
-    /// Number of parameters this state is for.
-    pub fn len(&self) -> usize {
-        self.m.len()
-    }
-
-    /// Whether it tracks no parameters.
-    pub fn is_empty(&self) -> bool {
-        self.m.is_empty()
-    }
-
-    /// One descent step on `params` along the loss gradient `grad`.
-    pub fn step(&mut self, params: &mut [f64], grad: &[f64]) {
-        assert_eq!(params.len(), self.m.len(), "Adam state size");
-        assert_eq!(grad.len(), self.m.len(), "gradient size");
-        self.step += 1;
-        let b1t = 1.0 - self.beta1.powi(self.step as i32);
-        let b2t = 1.0 - self.beta2.powi(self.step as i32);
-        let step_size = self.lr / b1t;
-        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
-        // Element-wise, so chunking over threads changes no result; zipped slices (no
-        // bounds checks) let it vectorize. Serial, it was ~3% of a 224k-parameter ELBO
-        // step, all of it outside the per-latent parallel part.
-        type Chunk<'a> = ((&'a mut [f64], &'a [f64]), (&'a mut [f64], &'a mut [f64]));
-        let body = |((p, g), (m, v)): Chunk<'_>| {
-            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *p -= step_size * *m / ((*v / b2t).sqrt() + eps);
-            }
-        };
-        const CHUNK: usize = 1 << 14;
-        if params.len() <= CHUNK {
-            body(((params, grad), (&mut self.m, &mut self.v)));
-        } else {
-            params
-                .par_chunks_mut(CHUNK)
-                .zip(grad.par_chunks(CHUNK))
-                .zip(self.m.par_chunks_mut(CHUNK).zip(self.v.par_chunks_mut(CHUNK)))
-                .for_each(body);
-        }
-    }
-}
+//! L-BFGS (Nocedal & Wright, 2006, Alg. 7.4, two-loop recursion) for deterministic
+//! full-batch objectives, where it needs far fewer gradient evaluations than Adam.
 
 /// Limited-memory BFGS state: the last `memory` curvature pairs `(s, y)`.
 #[derive(Clone, Debug)]
@@ -212,19 +131,5 @@ mod tests {
         );
         assert!(iters < 100, "{iters} iterations");
         assert!(fx < 1e-12);
-    }
-
-    #[test]
-    fn minimizes_a_quadratic_and_matches_a_hand_computed_first_step() {
-        let mut p = vec![3.0, -2.0];
-        let mut adam = Adam::new(2, 0.1);
-        // First step of Adam moves each coordinate by lr·sign(g) (bias correction).
-        adam.step(&mut p, &[6.0, -4.0]);
-        assert!((p[0] - 2.9).abs() < 1e-9 && (p[1] + 1.9).abs() < 1e-9);
-        for _ in 0..2000 {
-            let g = [2.0 * p[0], 2.0 * p[1]];
-            adam.step(&mut p, &g);
-        }
-        assert!(p[0].abs() < 1e-3 && p[1].abs() < 1e-3, "{p:?}");
     }
 }
