@@ -37,11 +37,7 @@ fn cholesky_in_place(a: &mut [f64], k: usize) -> Result<(), usize> {
 /// retries with `jitter · mean(diag) · I` for growing jitters.
 ///
 /// On final failure returns `(pivot, largest absolute jitter tried)`.
-pub(crate) fn cholesky_jittered(
-    k: usize,
-    get: impl Fn(usize, usize) -> f64,
-    out: &mut [f64],
-) -> Result<(), (usize, f64)> {
+pub fn cholesky_jittered(k: usize, get: impl Fn(usize, usize) -> f64, out: &mut [f64]) -> Result<(), (usize, f64)> {
     debug_assert!(out.len() >= k * k);
     let fill = |out: &mut [f64], jitter: f64| {
         for i in 0..k {
@@ -75,7 +71,7 @@ pub(crate) fn cholesky_jittered(
 }
 
 /// `x ← L⁻¹ x` for lower-triangular row-major `L` (`k × k`).
-pub(crate) fn forward_solve(l: &[f64], k: usize, x: &mut [f64]) {
+pub fn forward_solve(l: &[f64], k: usize, x: &mut [f64]) {
     for i in 0..k {
         let mut s = x[i];
         for p in 0..i {
@@ -86,7 +82,7 @@ pub(crate) fn forward_solve(l: &[f64], k: usize, x: &mut [f64]) {
 }
 
 /// `y += L x` for lower-triangular row-major `L` (`k × k`).
-pub(crate) fn add_lower_times(l: &[f64], k: usize, x: &[f64], y: &mut [f64]) {
+pub fn add_lower_times(l: &[f64], k: usize, x: &[f64], y: &mut [f64]) {
     for a in 0..k {
         let row = &l[a * k..a * k + a + 1];
         y[a] += row.iter().zip(x).map(|(l, x)| l * x).sum::<f64>();

@@ -37,7 +37,7 @@
 //! `HotGp` without state sampling and `OptimisticIndependent` factor nothing.
 
 mod check;
-mod chol;
+pub mod chol;
 mod hucrl;
 pub mod normal;
 mod rules;
