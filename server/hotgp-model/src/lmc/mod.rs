@@ -134,11 +134,8 @@ impl Default for GpConfig {
             noise_rank: 4,
             mixer: Mixer::Learned,
             variational_update: VariationalUpdate::ClosedForm,
-            // Measured on Reacher-v5 / HalfCheetah-v5 (5000/1000, bench/quality): with
-            // log-scale kernel parameters, cosine-decayed Adam (0.02 → 0.002) beats 1000
-            // constant-0.01 epochs with softplus ones. Over the β-NLL mean the ELBO
-            // flattens early: 150 epochs give the same held-out NLL as 300 (Reacher
-            // −46.6 vs −46.5, HalfCheetah −10.8 vs −10.9) in half the time.
+            // Log-scale kernel parameters let a cosine-decayed rate (0.02 → 0.002) converge
+            // in 150 epochs (`docs/model.md`, "GP optimizer").
             lr: 2e-2,
             batch_size: 256,
             max_epochs: 150,

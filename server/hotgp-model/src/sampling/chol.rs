@@ -1,5 +1,6 @@
 //! Small dense Cholesky factorizations and triangular products for per-point `T × T`
-//! blocks (no allocation).
+//! blocks (no allocation). Hand-written rather than nalgebra's: as fast at the main
+//! tasks' sizes, and a failure names its pivot (`docs/model.md`, "Per-point algebra").
 
 /// Relative jitters tried after a plain factorization fails (times the mean diagonal).
 const JITTERS: [f64; 4] = [1e-12, 1e-10, 1e-8, 1e-6];
