@@ -5,7 +5,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-learner bench-router quality clean zenohd docker-deploy docker-lint
+.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-learner bench-router quality results clean zenohd docker-deploy docker-lint
 
 $(STAMP): requirements-dev.txt clients/requirements.txt clients/requirements-tasks.txt clients/pyproject.toml
 	python3 -m venv .venv
@@ -74,6 +74,15 @@ bench: setup
 bench-service: setup
 	mkdir -p runs
 	$(PY) bench/service_bench.py --hotgpd $(CURDIR)/target/release/hotgpd --out runs/bench_service.json
+
+# Every study's figures and tables (docs/results/<name>/) from its committed per-run files
+# in studies/results/<name>/; starts no run. One study: hotgp study SPEC --report.
+results: $(STAMP)
+	@for spec in studies/*.toml; do \
+		name=$$(basename $$spec .toml); \
+		if [ -d studies/results/$$name ]; then $(PY) -m hotgp study $$spec --report || exit 1; \
+		else echo "$$name: no committed results yet"; fi; \
+	done
 
 # SB3 SAC vs SBX SAC: gradient steps/s in interleaved rounds (1 and 2 threads), achieved
 # GFLOP/s against a float32 GEMM, then the whole loop per real step through the CLI.

@@ -265,8 +265,10 @@ class TrainConfig:
     num_elites: int = 5
 
     # ---- learner --------------------------------------------------------------------
-    learner: LearnerBackend = "sb3"
-    """SAC implementation: "sb3" (stable-baselines3, PyTorch) or "sbx" (SBX, JAX)."""
+    learner: LearnerBackend = "sbx"
+    """SAC implementation: "sbx" (SBX, JAX; the default: the same algorithm, ~1.7-1.9× the
+    gradient steps per second of SB3 on one core, see docs/benchmarks.md) or "sb3"
+    (stable-baselines3, PyTorch: the reference's family)."""
     sac_updates_per_step: int
     """G: gradient steps per real step on imagined data."""
     real_data_ratio: float = 0.0

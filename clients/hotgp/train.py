@@ -46,6 +46,7 @@ it runs and ``summary.json`` when it finished. Metric names are namespaced:
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import shutil
 import time
@@ -67,7 +68,7 @@ from hotgp import tasks
 from hotgp.buffers import ImaginedBuffer, MixedBuffer, RealData
 from hotgp.config import TrainConfig, rollout_requests_per_refit, rule_params
 from hotgp.errors import HotGpError
-from hotgp.learners import Learner, make_learner
+from hotgp.learners import Learner, make_learner, xla_cpu_flags
 from hotgp.runlog import RunLog, Timings, atomic_pickle, provenance, timed
 
 Array = NDArray[np.float64]
@@ -374,9 +375,12 @@ class Trainer:
         if cfg.rule == "hucrl":  # the policy also outputs eta (H-UCRL's hallucinated control)
             self.env = HallucinatedControl(self.env, self.spec.obs_dim)
             self.eval_env = HallucinatedControl(self.eval_env, self.spec.obs_dim)
+        # SBX's XLA threads match SB3's torch threads (JAX fixes them at its first import).
+        os.environ.setdefault("XLA_FLAGS", xla_cpu_flags(opts.torch_threads))
+        self.learner: Learner = make_learner(cfg, self.env)
+        # After make_learner, which reseeds the action space with cfg.seed (SB3's seeding).
         self.env.action_space.seed(cfg.seed + 2)
         self.rng = np.random.default_rng(cfg.seed)
-        self.learner: Learner = make_learner(cfg, self.env)
         obs_space, act_space = self.env.observation_space, self.env.action_space
         self.real_rb = ImaginedBuffer(
             cfg.total_steps + cfg.initial_exploration_steps, obs_space, act_space, device="cpu"
