@@ -7,7 +7,8 @@ CARGO ?= cargo
 
 .PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-learner bench-router quality clean zenohd docker-deploy docker-lint
 
-$(STAMP): requirements-dev.txt clients/requirements.txt clients/requirements-tasks.txt clients/pyproject.toml
+$(STAMP): requirements-dev.txt clients/requirements.txt clients/requirements-tasks.txt clients/pyproject.toml \
+		bench/pyproject.toml
 	python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements-dev.txt

@@ -27,7 +27,7 @@ Synthetic data (``synthetic``; seed ``--seed``, default 0, numpy PCG64): x ~ N(0
 y = tanh(x W1 + b1) W2 + 0.3 sin(x[:, :T]) + eps, W1 ~ N(0, 1/D) (D x 64), b1 ~ U(-1, 1),
 W2 ~ N(0, 1/64) (64 x T), eps ~ N(0, diag(sigma(x)^2)) with
 sigma(x) = 0.05 + 0.1 * logistic(x[:, 0]). The GP parameters for pred/ref/elbo are
-``gpytorch_models.randomize`` draws (inducing inputs ~ N(0, 1), as the inputs).
+``hotgp_bench.gpytorch_models.randomize`` draws (inducing inputs ~ N(0, 1), as the inputs).
 
 Prints one JSON object and writes it to ``--out`` if given. Run from the repo root:
   .venv/bin/python bench/gpytorch_bench.py --out runs/gpytorch_bench.json
@@ -48,13 +48,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import gpytorch
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-
-import gpytorch
-import gpytorch_models as gm
+from hotgp_bench import gpytorch_models as gm
 
 DTYPE = torch.float64
 

@@ -16,7 +16,7 @@ GPyTorch semantics that the Rust side must reproduce (GPyTorch 1.15.2, float64):
   with j1 != j2 so that swapping them is caught.
 
 Every case is also checked against a plain numpy implementation
-(``gpytorch_models.numpy_reference``) as an independent check of how the GPyTorch
+(``hotgp_bench.gpytorch_models.numpy_reference``) as an independent check of how the GPyTorch
 predictive is extracted (interleaved N*T layout, per-point blocks).
 """
 
@@ -27,10 +27,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import gpytorch_models as gm
 import numpy as np
 import pytest
 import torch
+from hotgp_bench import gpytorch_models as gm
 
 torch.set_num_threads(2)
 

@@ -1,4 +1,6 @@
-"""The shift metric's nulls in bench/quality/compare.py.
+"""The quality metrics of bench/quality/compare.py (``hotgp_bench.metrics``): the shift
+metric's nulls, the conditional slope, and the exact Reacher-v5 reward
+(``hotgp_bench.reacher_reward``).
 
 Held-out errors persist along a trajectory, so the i.i.d. null (random subsets that
 ignore the reward) understates how large an empirical shift can be by chance; the
@@ -7,17 +9,13 @@ block-permutation null must stay calibrated there and still detect a real coupli
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from hotgp_bench import metrics, reacher_reward
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench" / "quality"))
-import compare
-
-N, BLOCK, D = 1000, compare.SHIFT_NULL_BLOCK, 3
+N, BLOCK, D = 1000, metrics.SHIFT_NULL_BLOCK, 3
 
 
 def residuals(rng: np.random.Generator, coupling: float, n: int = N) -> np.ndarray:
@@ -36,12 +34,12 @@ def residuals(rng: np.random.Generator, coupling: float, n: int = N) -> np.ndarr
 
 def shift(y: np.ndarray) -> dict[str, Any]:
     n, t = y.shape
-    return compare.optimistic_shift(y, np.zeros_like(y), np.broadcast_to(np.eye(t), (n, t, t)))
+    return metrics.optimistic_shift(y, np.zeros_like(y), np.broadcast_to(np.eye(t), (n, t, t)))
 
 
 @pytest.fixture
 def fewer_draws(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(compare, "SHIFT_NULL_DRAWS", 400)
+    monkeypatch.setattr(metrics, "SHIFT_NULL_DRAWS", 400)
 
 
 @pytest.mark.usefixtures("fewer_draws")
@@ -70,13 +68,13 @@ def test_block_null_keeps_the_runs_and_needs_two() -> None:
     rng = np.random.default_rng(2)
     z = rng.normal(size=(2 * BLOCK + 7, 2))
     e_r = rng.normal(size=len(z))
-    norms = np.linalg.norm(compare.block_null_means(z, e_r, BLOCK, 50, rng), axis=1)
+    norms = np.linalg.norm(metrics.block_null_means(z, e_r, BLOCK, 50, rng), axis=1)
     # Two runs: the permutation either keeps the pairing or swaps the runs.
     full = np.linalg.norm(z[: 2 * BLOCK][e_r[: 2 * BLOCK] > 0].mean(0))
     swapped = np.concatenate([e_r[BLOCK : 2 * BLOCK], e_r[:BLOCK]])
     other = np.linalg.norm(z[: 2 * BLOCK][swapped > 0].mean(0))
     assert set(np.round(norms, 12)) <= {round(full, 12), round(other, 12)}
-    assert np.isnan(compare.block_null_means(z[:BLOCK], e_r[:BLOCK], BLOCK, 5, rng)).all()
+    assert np.isnan(metrics.block_null_means(z[:BLOCK], e_r[:BLOCK], BLOCK, 5, rng)).all()
 
 
 @pytest.mark.usefixtures("fewer_draws")
@@ -125,11 +123,11 @@ def test_conditional_slope_is_one_for_the_right_coupling_and_blind_spots_of_the_
     reps = 20
     for _ in range(reps):
         y, mean, cov = sign_flipping(rng, 2000, kappa=1.0, model_kappa=1.0)
-        c = compare.conditional_slope(y, mean, cov, draws=400)
+        c = metrics.conditional_slope(y, mean, cov, draws=400)
         covered += c["slope_lo"] <= 1.0 <= c["slope_hi"]
         slopes.append(c["slope"])
         assert c["r2_gain"] > 0.05, c
-        shift_norms.append(compare.optimistic_shift(y, mean, cov)["model_norm"])
+        shift_norms.append(metrics.optimistic_shift(y, mean, cov)["model_norm"])
     assert covered >= 16, (covered, slopes)
     assert abs(np.mean(slopes) - 1.0) < 0.05, slopes
     # The sign flips with the input, so the average shift sees (almost) none of it.
@@ -140,40 +138,40 @@ def test_conditional_slope_measures_how_wrong_the_coupling_is() -> None:
     rng = np.random.default_rng(4)
     # Half the coupling in Sigma_sr (the right Sigma_rr): the data move twice as far.
     y, mean, cov = sign_flipping(rng, 5000, kappa=1.0, model_kappa=0.5)
-    assert compare.conditional_slope(y, mean, cov, draws=400)["slope"] == pytest.approx(
+    assert metrics.conditional_slope(y, mean, cov, draws=400)["slope"] == pytest.approx(
         2.0, rel=0.15
     )
     # A coupling the data lack: slope near 0, and conditioning only adds error.
     y, mean, cov = sign_flipping(rng, 5000, kappa=0.0, model_kappa=1.0)
-    c = compare.conditional_slope(y, mean, cov, draws=400)
+    c = metrics.conditional_slope(y, mean, cov, draws=400)
     assert c["slope_lo"] < 0.0 < c["slope_hi"] and abs(c["slope"]) < 0.1, c
     assert c["r2_gain"] < 0.0
     # No coupling in the model (diagonal covariance): undefined, not 0 or 1.
     diag = np.broadcast_to(np.eye(D + 1), cov.shape)
-    assert np.isnan(compare.conditional_slope(y, mean, diag)["slope"])
+    assert np.isnan(metrics.conditional_slope(y, mean, diag)["slope"])
 
 
 def test_exact_reward_delta_method_matches_monte_carlo() -> None:
-    import reward_oracle
-
     rng = np.random.default_rng(5)
     t = 11  # Reacher-v5: 10 state dims, reward last
     for _ in range(3):
         states = rng.normal(size=(1, 10))
-        states[0, reward_oracle.TIP] = rng.normal(size=2) * 0.15
+        states[0, reacher_reward.TIP] = rng.normal(size=2) * 0.15
         actions = rng.normal(size=(1, 2)) * 0.5
         mean = np.zeros((1, t))
         mean[0, :10] = rng.normal(size=10) * 0.02
         g = rng.normal(size=(10, 10))
-        scale = 0.05 * np.linalg.norm(states[0, reward_oracle.TIP] + mean[0, reward_oracle.TIP])
+        scale = 0.05 * np.linalg.norm(states[0, reacher_reward.TIP] + mean[0, reacher_reward.TIP])
         s_ss = scale**2 * (g @ g.T / 10 + 0.1 * np.eye(10))
         cov = np.zeros((1, t, t))
         cov[0, :10, :10] = s_ss
         cov[0, -1, -1] = 1.0
         w = np.array([1.0, 0.7])
-        o_mean, o_cov = reward_oracle.exact_reward_prediction(states, actions, mean, cov, w)
+        o_mean, o_cov = reacher_reward.exact_reward_prediction(states, actions, mean, cov, w)
         ds = rng.multivariate_normal(mean[0, :10], s_ss, size=400_000)
-        r = -w[0] * np.linalg.norm(states[0, reward_oracle.TIP] + ds[:, reward_oracle.TIP], axis=1)
+        r = -w[0] * np.linalg.norm(
+            states[0, reacher_reward.TIP] + ds[:, reacher_reward.TIP], axis=1
+        )
         r -= w[1] * (actions**2).sum()
         sd_r = r.std()
         assert o_mean[0, -1] == pytest.approx(r.mean(), abs=0.02 * sd_r)

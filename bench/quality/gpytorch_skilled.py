@@ -24,6 +24,8 @@ import torch
 from scipy.cluster.vq import kmeans2
 from torch import nn
 
+from hotgp_bench.gpytorch_models import LMCSVGP
+
 # Soft clamp bounds of the NN log-variance head (reference values, raw target units).
 MIN_LOGVAR = -10.0
 MAX_LOGVAR = 0.5
@@ -161,32 +163,6 @@ def train_nn(
     return net, train_idx, epochs
 
 
-class LMCModel(gpytorch.models.ApproximateGP):
-    """Q independent whitened SVGPs (Matérn-5/2 ARD, own inducing inputs) mixed by A (QxT)."""
-
-    def __init__(self, inducing: torch.Tensor, num_tasks: int) -> None:
-        q, _, d = inducing.shape
-        batch = torch.Size([q])
-        var_dist = gpytorch.variational.CholeskyVariationalDistribution(
-            inducing.shape[-2], batch_shape=batch
-        )
-        base = gpytorch.variational.VariationalStrategy(
-            self, inducing, var_dist, learn_inducing_locations=True
-        )
-        strategy = gpytorch.variational.LMCVariationalStrategy(
-            base, num_tasks=num_tasks, num_latents=q, latent_dim=-1
-        )
-        super().__init__(strategy)
-        self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
-        self.covar_module = gpytorch.kernels.ScaleKernel(
-            gpytorch.kernels.MaternKernel(nu=2.5, ard_num_dims=d, batch_shape=batch),
-            batch_shape=batch,
-        )
-
-    def forward(self, x: torch.Tensor) -> gpytorch.distributions.MultivariateNormal:
-        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
-
-
 def _nn_noise_estimate(x: np.ndarray, e: np.ndarray) -> np.ndarray:
     """Per-output noise variance from nearest-neighbour differences: Var(e_i - e_nn(i)) / 2."""
     sq = (x**2).sum(1)
@@ -198,7 +174,7 @@ def _nn_noise_estimate(x: np.ndarray, e: np.ndarray) -> np.ndarray:
 
 def init_gp(
     x: np.ndarray, z: np.ndarray, cfg: Config, rng: np.random.Generator
-) -> tuple[LMCModel, gpytorch.likelihoods.MultitaskGaussianLikelihood, dict[str, float]]:
+) -> tuple[LMCSVGP, gpytorch.likelihoods.MultitaskGaussianLikelihood, dict[str, float]]:
     """Build the LMC model with every parameter initialized from the (z-scored) data."""
     n, d = x.shape
     t = z.shape[1]
@@ -209,7 +185,8 @@ def init_gp(
         c, _ = kmeans2(x, m, minit="++", seed=rng, iter=25)
         centres.append(c)
     inducing = torch.as_tensor(np.stack(centres), dtype=torch.float64)
-    model = LMCModel(inducing, t).double()
+    # GPyTorch's own jitter (None: its float64 default), as a user who does not tune it.
+    model = LMCSVGP(inducing, t, kzz_jitter=None, output_jitter=None).double()
     lik = gpytorch.likelihoods.MultitaskGaussianLikelihood(num_tasks=t, rank=0).double()
 
     # Noise: nearest-neighbour difference estimate, kept inside [min, max] fractions.
@@ -237,7 +214,7 @@ def init_gp(
 
 
 def train_gp(
-    model: LMCModel,
+    model: LMCSVGP,
     lik: gpytorch.likelihoods.MultitaskGaussianLikelihood,
     x: torch.Tensor,
     z: torch.Tensor,

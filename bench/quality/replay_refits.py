@@ -28,7 +28,8 @@ from hotgp.client import Client
 from hotgp.config import q_lo_at
 from hotgp.server import Hotgpd
 from scaling_probe import load, run_config
-from scipy.stats import norm
+
+from hotgp_bench.metrics import upper_tail_mean
 
 
 def main() -> None:
@@ -54,7 +55,7 @@ def main() -> None:
             n = stop
             report = client.fit()
             q_lo = q_lo_at(refit, cfg)
-            zbar = norm.pdf(norm.ppf(q_lo)) / (1 - q_lo)
+            zbar = upper_tail_mean(q_lo)
             idx = rng.choice(n, 2000)
             actions = {
                 "own": a[idx],

@@ -35,6 +35,8 @@ from hotgp.config import TrainConfig, resolve
 from hotgp.train import model_config
 from scipy.stats import norm
 
+from hotgp_bench.metrics import upper_tail_mean
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -98,7 +100,7 @@ def main() -> None:
         "states": np.concatenate([v[0] for v in sets.values()]),
         "actions": np.concatenate([v[1] for v in sets.values()]),
     }
-    zbar = norm.pdf(norm.ppf(args.q_lo)) / (1 - args.q_lo)
+    zbar = upper_tail_mean(args.q_lo)
     train = {
         "states": s[: args.n],
         "actions": a[: args.n],

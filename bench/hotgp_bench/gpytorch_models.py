@@ -13,8 +13,10 @@ in ``VariationalStrategy.forward``), so each latent variance is k(x,x) + j1 - a'
 ``LMCVariationalStrategy.jitter_val`` (j2) is added to the diagonal of the mixed
 (N*T x N*T) covariance of f. The builders here pass both explicitly.
 
-Used by tests/test_oracle_gpytorch.py and bench/gpytorch_bench.py (import it with
-``tests/`` on ``sys.path``).
+The one GPyTorch LMC model of the repository: tests/test_oracle_gpytorch.py checks the
+Rust model against it, bench/gpytorch_bench.py times it, and
+bench/quality/gpytorch_skilled.py fits it (with GPyTorch's default jitter, ``None``) as the
+skilled user's residual GP.
 """
 
 from __future__ import annotations
