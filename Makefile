@@ -51,6 +51,7 @@ lint: $(STAMP)
 	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
 	$(PY) -m ruff check tests bench clients
 	$(PY) -m ruff format --check tests bench clients
+	$(PY) -m mypy --config-file clients/pyproject.toml clients/hotgp
 
 test-rust:
 	$(CARGO) test --release --workspace

@@ -39,9 +39,9 @@ class ImaginedBuffer(ReplayBuffer):
         if n == 0:
             return
         if n > self.buffer_size:  # only the newest rows survive a FIFO anyway
-            obs, next_obs, scaled_actions, rewards, dones = (
-                x[-self.buffer_size :] for x in (obs, next_obs, scaled_actions, rewards, dones)
-            )
+            newest = slice(-self.buffer_size, None)
+            obs, next_obs, scaled_actions = obs[newest], next_obs[newest], scaled_actions[newest]
+            rewards, dones = rewards[newest], dones[newest]
             n = self.buffer_size
         idx = (self.pos + np.arange(n)) % self.buffer_size
         self.observations[idx, 0] = obs
@@ -97,11 +97,8 @@ class MixedBuffer(ReplayBuffer):
         if len(parts) == 1:
             return parts[0]
         # Optional fields (e.g. n-step ``discounts``) are None in both parts.
-        return ReplayBufferSamples(
-            *(
-                None if any(x is None for x in xs) else torch.cat(xs)
-                for xs in zip(*parts, strict=True)
-            )
+        return ReplayBufferSamples._make(
+            None if any(x is None for x in xs) else torch.cat(xs) for xs in zip(*parts, strict=True)
         )
 
 

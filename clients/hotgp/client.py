@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Self, TypeVar
+from typing import Any, Protocol, Self, TypeVar
 
 import numpy as np
 import zenoh
@@ -34,7 +34,23 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODEL_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 """A model name is one key-expression chunk (the server enforces the same pattern)."""
 
-OPERATIONS: dict[str, type[Message]] = {
+
+class _Response(Protocol):
+    """What every response message has: a ``version`` and a ``result`` oneof of ``ok``
+    (the operation's own message) and ``error``."""
+
+    version: int
+    error: pb.Error
+
+    @property
+    def ok(self) -> Message: ...
+
+    def ParseFromString(self, serialized: bytes) -> int: ...
+
+    def WhichOneof(self, oneof_group: str) -> str | None: ...
+
+
+OPERATIONS: dict[str, type[_Response]] = {
     "create": pb.CreateResponse,
     "transitions": pb.TransitionsResponse,
     "fit": pb.FitResponse,
@@ -44,7 +60,7 @@ OPERATIONS: dict[str, type[Message]] = {
 """Each operation (the last key chunk) with the response message it is answered by."""
 
 FloatArray = NDArray[np.float64]
-R = TypeVar("R", bound=Message)
+R = TypeVar("R", bound=_Response)
 
 
 # ---- results ------------------------------------------------------------------------------
@@ -556,7 +572,8 @@ class Client:
         """Close the Zenoh session (idempotent)."""
         with self._lock:
             if not self._session.is_closed():
-                self._session.close()
+                # zenoh's stub declares close() without annotations.
+                self._session.close()  # type: ignore[no-untyped-call]
 
     def __enter__(self) -> Self:
         return self

@@ -143,7 +143,7 @@ def _no_output_logger() -> Any:
 class _Bounds:
     """Affine map between a Box action space and [-1, 1], in float64."""
 
-    def __init__(self, space: gym.Space) -> None:
+    def __init__(self, space: gym.Space[Any]) -> None:
         if not isinstance(space, gym.spaces.Box):
             raise TypeError(f"SAC needs a Box action space, got {space}")
         self.low = np.asarray(space.low, dtype=np.float64)
@@ -266,16 +266,24 @@ class Sb3Learner:
     def unscale_action(self, a: Array) -> Array:
         return self._bounds.unscale(a)
 
+    def _entropy(self) -> tuple[torch.Tensor, torch.optim.Optimizer]:
+        """SAC's log entropy coefficient and its optimizer, both set because the
+        coefficient is learned (``ent_coef="auto_<alpha>"`` in ``_sac_kwargs``)."""
+        sac = self.algorithm
+        assert sac.log_ent_coef is not None and sac.ent_coef_optimizer is not None
+        return sac.log_ent_coef, sac.ent_coef_optimizer
+
     def state_dict(self) -> dict[str, Any]:
         sac = self.algorithm
+        log_ent_coef, ent_coef_optimizer = self._entropy()
         return {
             "backend": self.backend,
             # actor, critics and target critics
             "policy": _to_numpy(dict(sac.policy.state_dict())),
             "actor_optimizer": _to_numpy(sac.actor.optimizer.state_dict()),
             "critic_optimizer": _to_numpy(sac.critic.optimizer.state_dict()),
-            "log_ent_coef": _to_numpy(sac.log_ent_coef),
-            "ent_coef_optimizer": _to_numpy(sac.ent_coef_optimizer.state_dict()),
+            "log_ent_coef": _to_numpy(log_ent_coef),
+            "ent_coef_optimizer": _to_numpy(ent_coef_optimizer.state_dict()),
             "torch_rng": torch.get_rng_state().numpy().copy(),
             "n_updates": self.n_updates,
             "snapshots": self._snapshots,
@@ -284,12 +292,13 @@ class Sb3Learner:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         _check_backend(state, self.backend)
         sac = self.algorithm
+        log_ent_coef, ent_coef_optimizer = self._entropy()
         sac.policy.load_state_dict(_to_torch(state["policy"]))  # in place: optimizers keep refs
         sac.actor.optimizer.load_state_dict(_to_torch(state["actor_optimizer"]))
         sac.critic.optimizer.load_state_dict(_to_torch(state["critic_optimizer"]))
         with torch.no_grad():
-            sac.log_ent_coef.copy_(torch.from_numpy(state["log_ent_coef"]))
-        sac.ent_coef_optimizer.load_state_dict(_to_torch(state["ent_coef_optimizer"]))
+            log_ent_coef.copy_(torch.from_numpy(state["log_ent_coef"]))
+        ent_coef_optimizer.load_state_dict(_to_torch(state["ent_coef_optimizer"]))
         torch.set_rng_state(torch.from_numpy(state["torch_rng"].copy()))
         sac._n_updates = int(state["n_updates"])
         self._snapshots = int(state["snapshots"])
@@ -457,7 +466,9 @@ def _shared_apply(module: Any) -> Callable[..., Any]:
         for f in dataclasses.fields(module)
         if f.name not in ("parent", "name")
     )
-    return _module(type(module), fields).apply
+    cls: type = type(module)
+    apply: Callable[..., Any] = _module(cls, fields).apply
+    return apply
 
 
 @functools.cache

@@ -36,7 +36,7 @@ rollouts itself, ``ModelEnv`` is for learners that need a ``gymnasium.Env``.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol, SupportsFloat
+from typing import TYPE_CHECKING, Any, Protocol, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -46,6 +46,8 @@ if TYPE_CHECKING:
     from hotgp.tasks import TaskSpec
 
 Array = NDArray[np.float64]
+Action = NDArray[np.floating | np.integer]
+"""An action as the action space holds it (the task's, float32 for MuJoCo); ``step`` casts it."""
 TerminationFn = Callable[[Array, Array, Array], Any]
 
 _SEED_BOUND = 2**63  # request seeds are uint64 on the wire; stay in int64 for numpy
@@ -83,7 +85,7 @@ def _model_version(obj: Any) -> int | None:
     return None
 
 
-class ModelEnv(gym.Env[Array, Array]):
+class ModelEnv(gym.Env[Array, Action]):
     """Imagined environment backed by a served model.
 
     Args:
@@ -103,7 +105,10 @@ class ModelEnv(gym.Env[Array, Array]):
         seed: seeds the first ``reset`` that names no seed.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    # Gymnasium declares metadata an instance attribute, so it cannot be a ClassVar here.
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
+    observation_space: gym.spaces.Box[np.float64]
+    action_space: gym.spaces.Box
 
     def __init__(
         self,
@@ -183,7 +188,7 @@ class ModelEnv(gym.Env[Array, Array]):
         self._version = _model_version(self.client.status())
         return self._state.copy(), {"start_index": index, "model_version": self._version}
 
-    def step(self, action: Array) -> tuple[Array, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: Action) -> tuple[Array, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         act = np.asarray(action, dtype=np.float64).reshape(1, -1)
@@ -228,6 +233,6 @@ def _task_action_space(spec: TaskSpec) -> gym.spaces.Box:
     try:
         space = env.action_space
         assert isinstance(space, gym.spaces.Box)
-        return gym.spaces.Box(space.low, space.high, dtype=space.dtype)  # type: ignore[arg-type]
+        return gym.spaces.Box(space.low, space.high, dtype=space.dtype)
     finally:
         env.close()

@@ -50,6 +50,8 @@ from hotgp.tasks.pointmaze import SUCCESS_RADIUS as POINTMAZE_RADIUS
 from hotgp.tasks.pointmaze import make_pointmaze, pointmaze_reward
 
 Array = NDArray[np.float64]
+Action = NDArray[np.floating | np.integer]
+"""An action as the task's Box space holds it (float32 here), not necessarily float64."""
 RewardFn = Callable[[Array, Array, Array], Array]
 TerminationFn = Callable[[Array, Array, Array], NDArray[np.bool_]]
 
@@ -61,7 +63,7 @@ class TaskSpec:
     """One task: how to build it, its shapes, its reward and termination facts."""
 
     name: str
-    build: Callable[..., gym.Env[Array, Array]]
+    build: Callable[..., gym.Env[Array, Action]]
     """``build(max_episode_steps=..., **kwargs)`` returns the environment."""
     obs_dim: int
     act_dim: int
@@ -83,24 +85,24 @@ class TaskSpec:
     reward_doc: str = ""
 
 
-def _gym(gym_id: str) -> Callable[..., gym.Env[Array, Array]]:
-    def build(max_episode_steps: int, **kwargs: Any) -> gym.Env[Array, Array]:
+def _gym(gym_id: str) -> Callable[..., gym.Env[Array, Action]]:
+    def build(max_episode_steps: int, **kwargs: Any) -> gym.Env[Array, Action]:
         return gym.make(gym_id, max_episode_steps=max_episode_steps, **kwargs)
 
     return build
 
 
-def _sparse_reacher(action_penalty: float) -> Callable[..., gym.Env[Array, Array]]:
+def _sparse_reacher(action_penalty: float) -> Callable[..., gym.Env[Array, Action]]:
     def build(
         max_episode_steps: int, success_radius: float = SPARSE_REACHER_RADIUS, **kwargs: Any
-    ) -> gym.Env[Array, Array]:
+    ) -> gym.Env[Array, Action]:
         env = gym.make("Reacher-v5", max_episode_steps=max_episode_steps, **kwargs)
         return SparseReacher(env, action_penalty=action_penalty, success_radius=success_radius)
 
     return build
 
 
-def _vmas(max_episode_steps: int, **kwargs: Any) -> gym.Env[Array, Array]:
+def _vmas(max_episode_steps: int, **kwargs: Any) -> gym.Env[Array, Action]:
     from hotgp.tasks.vmas_coverage import make_vmas_coverage
 
     return make_vmas_coverage(max_steps=max_episode_steps, **kwargs)
@@ -205,7 +207,7 @@ def task_names() -> list[str]:
     return sorted(TASKS)
 
 
-class _SeedFirstReset(gym.Wrapper[Array, Array, Array, Array], gym.utils.RecordConstructorArgs):
+class _SeedFirstReset(gym.Wrapper[Array, Action, Array, Action], gym.utils.RecordConstructorArgs):
     """Applies ``make(..., seed=s)`` to the first ``reset()`` that names no seed.
 
     Gymnasium seeds an environment at ``reset(seed=...)``; this lets ``make`` take the seed
@@ -213,7 +215,7 @@ class _SeedFirstReset(gym.Wrapper[Array, Array, Array, Array], gym.utils.RecordC
     environment's own RNG stream, as usual.
     """
 
-    def __init__(self, env: gym.Env[Array, Array], seed: int) -> None:
+    def __init__(self, env: gym.Env[Array, Action], seed: int) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, seed=seed)
         super().__init__(env)
         self._pending: int | None = seed
@@ -227,7 +229,7 @@ class _SeedFirstReset(gym.Wrapper[Array, Array, Array, Array], gym.utils.RecordC
         return self.env.reset(seed=seed, options=options)
 
 
-def make(name: str, seed: int | None = None, **kwargs: Any) -> gym.Env[Array, Array]:
+def make(name: str, seed: int | None = None, **kwargs: Any) -> gym.Env[Array, Action]:
     """Build task ``name``.
 
     ``seed`` seeds the first reset (if it names no seed of its own) and the action and

@@ -46,7 +46,7 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 SPARSE_REACHER_RADIUS: float = 0.05
 """Success radius of the sparse Reacher (see the module docstring for why 0.05)."""
@@ -63,15 +63,18 @@ PUSHER_OBJECT = slice(17, 20)
 PUSHER_GOAL = slice(20, 23)
 
 Array = NDArray[np.float64]
+Action = NDArray[np.floating | np.integer]
+"""An action as the task's Box space holds it (float32 here), not necessarily float64."""
 
 
-def _sq_norm(action: Array) -> Array:
-    return np.sum(np.square(np.asarray(action, dtype=np.float64)), axis=-1)
+def _sq_norm(action: ArrayLike) -> Array:
+    sq: Array = np.sum(np.square(np.asarray(action, dtype=np.float64)), axis=-1)
+    return sq
 
 
 def reacher_reward(obs: Array, action: Array, next_obs: Array) -> Array:
     """Reacher-v5 reward, vectorized over leading dimensions."""
-    dist = np.linalg.norm(np.asarray(next_obs)[..., REACHER_DELTA], axis=-1)
+    dist: Array = np.linalg.norm(np.asarray(next_obs)[..., REACHER_DELTA], axis=-1)
     return -dist - REACHER_CTRL_WEIGHT * _sq_norm(action)
 
 
@@ -79,21 +82,21 @@ def pusher_reward(obs: Array, action: Array, next_obs: Array) -> Array:
     """Pusher-v5 reward, vectorized over leading dimensions."""
     nxt = np.asarray(next_obs)
     obj = nxt[..., PUSHER_OBJECT]
-    dist = np.linalg.norm(obj - nxt[..., PUSHER_GOAL], axis=-1)
-    near = np.linalg.norm(obj - nxt[..., PUSHER_TIPS], axis=-1)
+    dist: Array = np.linalg.norm(obj - nxt[..., PUSHER_GOAL], axis=-1)
+    near: Array = np.linalg.norm(obj - nxt[..., PUSHER_TIPS], axis=-1)
     return -dist - PUSHER_CTRL_WEIGHT * _sq_norm(action) - PUSHER_NEAR_WEIGHT * near
 
 
 def sparse_reacher_reward(
     obs: Array,
-    action: Array,
+    action: ArrayLike,
     next_obs: Array,
     *,
     action_penalty: float,
     success_radius: float = SPARSE_REACHER_RADIUS,
 ) -> Array:
     """``1[‖fingertip − target‖ ≤ ε] − c·‖a‖²`` on the post-step observation."""
-    dist = np.linalg.norm(np.asarray(next_obs)[..., REACHER_DELTA], axis=-1)
+    dist: Array = np.linalg.norm(np.asarray(next_obs)[..., REACHER_DELTA], axis=-1)
     return (dist <= success_radius).astype(np.float64) - action_penalty * _sq_norm(action)
 
 
@@ -102,7 +105,7 @@ def never_terminates(obs: Array, action: Array, next_obs: Array) -> NDArray[np.b
     return np.zeros(np.asarray(next_obs).shape[:-1], dtype=bool)
 
 
-class SparseReacher(gym.Wrapper[Array, Array, Array, Array], gym.utils.RecordConstructorArgs):
+class SparseReacher(gym.Wrapper[Array, Action, Array, Action], gym.utils.RecordConstructorArgs):
     """Reacher-v5 with the sparse reward above; dynamics, observation and limits unchanged.
 
     ``info`` keeps Reacher's ``reward_dist``/``reward_ctrl`` and adds ``distance``,
@@ -111,7 +114,7 @@ class SparseReacher(gym.Wrapper[Array, Array, Array, Array], gym.utils.RecordCon
 
     def __init__(
         self,
-        env: gym.Env[Array, Array],
+        env: gym.Env[Array, Action],
         action_penalty: float = 0.0,
         success_radius: float = SPARSE_REACHER_RADIUS,
     ) -> None:
@@ -127,7 +130,7 @@ class SparseReacher(gym.Wrapper[Array, Array, Array, Array], gym.utils.RecordCon
         self.action_penalty = float(action_penalty)
         self.success_radius = float(success_radius)
 
-    def step(self, action: Array) -> tuple[Array, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: Action) -> tuple[Array, SupportsFloat, bool, bool, dict[str, Any]]:
         next_obs, dense, terminated, truncated, info = self.env.step(action)
         dist = float(np.linalg.norm(next_obs[REACHER_DELTA]))
         # The penalty uses the action as given, like Reacher's own reward_ctrl (MuJoCo clips

@@ -35,21 +35,23 @@ POSITION = slice(0, 2)
 GOAL = slice(4, 6)
 
 Array = NDArray[np.float64]
+Action = NDArray[np.floating | np.integer]
+"""An action as the task's Box space holds it (float32 here), not necessarily float64."""
 
 
 def pointmaze_reward(obs: Array, action: Array, next_obs: Array) -> Array:
     """Sparse reward on the post-step flat observation, vectorized over leading dims."""
     nxt = np.asarray(next_obs)
-    dist = np.linalg.norm(nxt[..., POSITION] - nxt[..., GOAL], axis=-1)
+    dist: Array = np.linalg.norm(nxt[..., POSITION] - nxt[..., GOAL], axis=-1)
     return (dist <= SUCCESS_RADIUS).astype(np.float64)
 
 
 class FlatGoalObservation(
-    gym.ObservationWrapper[Array, Array, dict[str, Array]], gym.utils.RecordConstructorArgs
+    gym.ObservationWrapper[Array, Action, dict[str, Array]], gym.utils.RecordConstructorArgs
 ):
     """Flattens a goal Dict observation to ``[observation, desired_goal]``."""
 
-    def __init__(self, env: gym.Env[dict[str, Array], Array]) -> None:
+    def __init__(self, env: gym.Env[dict[str, Array], Action]) -> None:
         gym.utils.RecordConstructorArgs.__init__(self)  # lets gym.make(env.spec) rebuild it
         super().__init__(env)
         space = env.observation_space
@@ -57,8 +59,8 @@ class FlatGoalObservation(
         parts = [space["observation"], space["desired_goal"]]
         assert all(isinstance(p, gym.spaces.Box) for p in parts)
         self.observation_space = gym.spaces.Box(
-            low=np.concatenate([p.low for p in parts]),  # type: ignore[union-attr]
-            high=np.concatenate([p.high for p in parts]),  # type: ignore[union-attr]
+            low=np.concatenate([p.low for p in parts]),
+            high=np.concatenate([p.high for p in parts]),
             dtype=np.float64,
         )
 
@@ -67,14 +69,17 @@ class FlatGoalObservation(
             np.float64
         )
 
-    def step(self, action: Array) -> tuple[Array, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: Action) -> tuple[Array, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
+        # gymnasium annotates Wrapper.env with the wrapper's own observation type (Array);
+        # it is the inner env, whose observation is the Dict.
+        flat = self.observation(obs)  # type: ignore[arg-type]
         # gymnasium-robotics returns the reward as a 0-d numpy array; SB3 and the checker
         # expect a Python float.
-        return self.observation(obs), float(reward), bool(terminated), bool(truncated), info
+        return flat, float(reward), bool(terminated), bool(truncated), info
 
 
-def make_pointmaze(maze: str, max_episode_steps: int, **kwargs: Any) -> gym.Env[Array, Array]:
+def make_pointmaze(maze: str, max_episode_steps: int, **kwargs: Any) -> gym.Env[Array, Action]:
     """The flat sparse PointMaze ``maze`` ("UMaze" or "Medium")."""
     import gymnasium_robotics  # optional dependency: imported only for the maze tasks
 

@@ -26,13 +26,15 @@ size 1 on the CPU, ~5 ms per step with one torch thread on the development machi
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, SupportsFloat
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
+Action = NDArray[np.floating | np.integer]
+"""An action as the task's Box space holds it (float32 here), not necessarily float64."""
 
 DEFAULT_SCENARIO_KWARGS: dict[str, Any] = {
     "n_agents": 2,
@@ -45,10 +47,13 @@ DEFAULT_SCENARIO_KWARGS: dict[str, Any] = {
 EPISODE_STEPS: int = 100
 
 
-class VmasCoverage(gym.Env[Array, Array]):
+class VmasCoverage(gym.Env[Array, Action]):
     """Centralized single-agent wrapper of a VMAS scenario with ``num_envs=1``."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    # Gymnasium declares metadata an instance attribute, so it cannot be a ClassVar here.
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
+    observation_space: gym.spaces.Box[np.float64]
+    action_space: gym.spaces.Box[np.float32]
 
     def __init__(
         self,
@@ -99,7 +104,7 @@ class VmasCoverage(gym.Env[Array, Array]):
         obs = self._env.reset(seed=seed)
         return self._flat(obs), {}
 
-    def step(self, action: Array) -> tuple[Array, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: Action) -> tuple[Array, SupportsFloat, bool, bool, dict[str, Any]]:
         a = np.clip(
             np.asarray(action, dtype=np.float32), self.action_space.low, self.action_space.high
         )
@@ -116,6 +121,6 @@ class VmasCoverage(gym.Env[Array, Array]):
         )
 
 
-def make_vmas_coverage(**kwargs: Any) -> gym.Env[Array, Array]:
+def make_vmas_coverage(**kwargs: Any) -> gym.Env[Array, Action]:
     """The coverage task; keyword arguments go to the VMAS scenario (or ``max_steps``)."""
     return VmasCoverage(**kwargs)
