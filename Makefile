@@ -46,9 +46,15 @@ demo: setup
 model-demo: setup
 	./target/release/hotgp-tool demo
 
+# The Rust release rust-toolchain.toml stands for: that file names rustup's `stable` channel
+# (the one toolchain these machines have), so the number is checked here. Move both together.
+RUST_VERSION := 1.95
 lint: $(STAMP)
+	@$(CARGO) --version | grep -q '^cargo $(RUST_VERSION)\.' || \
+		{ echo "expected Rust $(RUST_VERSION) (rust-toolchain.toml), got: $$($(CARGO) --version)" >&2; exit 1; }
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
+	RUSTDOCFLAGS="-D warnings" $(CARGO) doc --workspace --no-deps
 	$(PY) -m ruff check tests bench clients
 	$(PY) -m ruff format --check tests bench clients
 	$(PY) -m mypy --config-file clients/pyproject.toml clients/hotgp

@@ -14,7 +14,7 @@ const MIN_STD: f64 = 1e-12;
 pub struct Normalizer {
     /// Column means.
     pub mean: Vec<f64>,
-    /// Column standard deviations (never below [`MIN_STD`]; 1 for constant columns).
+    /// Column standard deviations (never below `MIN_STD` = 1e-12; 1 for constant columns).
     pub std: Vec<f64>,
 }
 

@@ -66,6 +66,8 @@ pub struct ServeArgs {
     pub log: Option<String>,
     /// Serve only these models (repeatable): `<prefix>/<name|*|pattern-$*>`, or a bare name or
     /// pattern under --key-prefix [default: <key-prefix>/*]. See `ownership`.
+    // The doc is the --help text, shown verbatim: `<key-prefix>` is a placeholder, not HTML.
+    #[allow(rustdoc::invalid_html_tags)]
     #[arg(long = "own", value_name = "PATTERN")]
     pub own: Vec<String>,
     /// This daemon's name in `@hotgpd/<instance>/health` [default: its Zenoh id]
