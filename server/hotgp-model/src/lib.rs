@@ -37,4 +37,4 @@ pub mod variational;
 mod vexp;
 
 pub use error::ModelError;
-pub use prediction::Prediction;
+pub use prediction::{PartialPrediction, Prediction};

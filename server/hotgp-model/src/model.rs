@@ -24,8 +24,8 @@ use crate::mean::{
     stable_split_train_val, EnsembleConfig, EnsembleReport, GaussianEnsemble, GaussianMlp, MlpConfig, MlpReport,
 };
 use crate::normalize::{check_finite, inputs, Normalizer, Transitions};
-use crate::sampling::{draw, hucrl_random_search, Rule};
-use crate::{ModelError, Prediction};
+use crate::sampling::{draw, draw_partial, hucrl_random_search_partial, partial_rule, Rule};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 /// Which model predicts transitions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -361,6 +361,53 @@ fn pin_constant_outputs(p: &mut Prediction, constant: &[bool], value: &[f64]) {
     }
 }
 
+/// [`embed`] for a partial prediction: `p` covers the outputs `cols`; its reward column
+/// is the reward's only when the reward is among them (it is then the last of `cols`).
+fn embed_partial(p: PartialPrediction, cols: &[usize], t: usize) -> PartialPrediction {
+    if p.t == t {
+        return p;
+    }
+    let g = p.t;
+    let with_cov = p.has_cov();
+    let mut out = PartialPrediction::zeros(p.n, t, with_cov);
+    let reward_in_gp = cols.last() == Some(&(t - 1));
+    for i in 0..p.n {
+        for (a, &ca) in cols.iter().enumerate() {
+            out.mean[i * t + ca] = p.mean[i * g + a];
+            if with_cov {
+                out.var[i * t + ca] = p.var[i * g + a];
+                if reward_in_gp {
+                    out.reward_cov[i * t + ca] = p.reward_cov[i * g + a];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// [`pin_constant_outputs`] for a partial prediction.
+fn pin_constant_partial(p: &mut PartialPrediction, constant: &[bool], value: &[f64]) {
+    let t = p.t;
+    let r = t - 1;
+    let with_cov = p.has_cov();
+    for (j, _) in constant.iter().enumerate().filter(|(_, c)| **c) {
+        let sd = constant_output_sd(value[j]);
+        for i in 0..p.n {
+            p.mean[i * t + j] = value[j];
+            if !with_cov {
+                continue;
+            }
+            p.var[i * t + j] = sd * sd;
+            if j == r {
+                for k in 0..t {
+                    p.reward_cov[i * t + k] = 0.0;
+                }
+            }
+            p.reward_cov[i * t + j] = if j == r { sd * sd } else { 0.0 };
+        }
+    }
+}
+
 /// A HOT-GP model: fit it on transitions, then predict and roll out.
 #[derive(Clone)]
 pub struct HotGpModel {
@@ -633,6 +680,42 @@ impl HotGpModel {
         Ok(p)
     }
 
+    /// [`Self::predict`] without the full covariance: the means and, with `with_cov`, the
+    /// variances and the covariances with the reward ([`PartialPrediction`]), computed in
+    /// `O(T·Q)` per point; never an `n × T × T` array. The same values as the
+    /// corresponding entries of `predict` up to round-off.
+    pub fn predict_partial(
+        &self,
+        states: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+        seed: u64,
+        with_cov: bool,
+    ) -> Result<PartialPrediction, ModelError> {
+        let (x, norm) = self.normalized_inputs(states, actions)?;
+        let t = self.dims.output();
+        let mut p = if let Some(ens) = &self.ensemble {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut p = ens.predict_random_elite_partial(x.as_ref(), &mut rng, with_cov)?;
+            partial_to_raw(&mut p, &norm.target, None, &Normalizer::identity(t));
+            p
+        } else {
+            let predictor = self.predictor.as_ref().ok_or(ModelError::NotFitted)?;
+            let cols = gp_columns(&norm.constant_outputs, predictor.num_outputs(), t)?;
+            let mut p = embed_partial(predictor.predict_partial(x.as_ref(), with_cov), &cols, t);
+            let (nn, lv) = self.nn.predict(x.as_ref())?;
+            let unit = Mat::<f64>::from_fn(lv.nrows(), lv.ncols(), |i, j| {
+                residual_unit(norm.scale_exponents.get(j).copied().unwrap_or(0.0), lv[(i, j)])
+            });
+            partial_to_raw(&mut p, &norm.target, Some((&nn, &unit)), &norm.residual);
+            p
+        };
+        pin_constant_partial(&mut p, &norm.constant_outputs, &norm.target.mean);
+        if p.mean.iter().chain(&p.var).chain(&p.reward_cov).any(|v| !v.is_finite()) {
+            return Err(ModelError::NonFinite { what: "prediction" });
+        }
+        Ok(p)
+    }
+
     /// The NN mean's own prediction in raw units: mean and variance head (diagonal).
     pub fn predict_nn(
         &self,
@@ -671,24 +754,55 @@ impl HotGpModel {
         return_prediction: bool,
     ) -> Result<Rollout, ModelError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let pred = self.predict(states, actions, seed.wrapping_add(1))?;
-        let mut y = match rule {
-            RolloutRule::Draw(r) => draw(r, &pred, eta, &mut rng)?,
-            RolloutRule::HucrlSearch {
-                beta,
-                num_samples,
-                clip,
-            } => {
-                let d = self.dims.state;
-                let reward_at = |deltas: &[f64]| -> Result<Vec<f64>, ModelError> {
-                    let s2 = Mat::<f64>::from_fn(states.nrows(), d, |i, j| states[(i, j)] + deltas[i * d + j]);
-                    let p = self.predict(s2.as_ref(), actions, seed.wrapping_add(2))?;
-                    Ok((0..p.n).map(|i| p.mean[i * p.t + d]).collect())
+        let d = self.dims.state;
+        // Candidates of the random search are scored by the reward mean alone.
+        let reward_at = |deltas: &[f64]| -> Result<Vec<f64>, ModelError> {
+            let s2 = Mat::<f64>::from_fn(states.nrows(), d, |i, j| states[(i, j)] + deltas[i * d + j]);
+            let p = self.predict_partial(s2.as_ref(), actions, seed.wrapping_add(2), false)?;
+            Ok((0..p.n).map(|i| p.mean[i * p.t + d]).collect())
+        };
+        // Only what the rule reads is computed: the full n × T × T covariance for the
+        // rules with a per-point factorization (and when the caller wants it back), the
+        // variances and reward column for the optimistic rules, the mean for `mean`.
+        let partial = match rule {
+            _ if return_prediction => None,
+            RolloutRule::Draw(r) => partial_rule(r),
+            RolloutRule::HucrlSearch { .. } => Some(true),
+        };
+        let (mut y, pred) = match partial {
+            Some(with_cov) => {
+                let part = self.predict_partial(states, actions, seed.wrapping_add(1), with_cov)?;
+                let y = match rule {
+                    RolloutRule::Draw(r) => draw_partial(r, &part, &mut rng)?,
+                    RolloutRule::HucrlSearch {
+                        beta,
+                        num_samples,
+                        clip,
+                    } => hucrl_random_search_partial(&part, *beta, *num_samples, *clip, reward_at, &mut rng)?,
                 };
-                hucrl_random_search(&pred, *beta, *num_samples, *clip, reward_at, &mut rng)?
+                (y, None)
+            }
+            None => {
+                let pred = self.predict(states, actions, seed.wrapping_add(1))?;
+                let y = match rule {
+                    RolloutRule::Draw(r) => draw(r, &pred, eta, &mut rng)?,
+                    RolloutRule::HucrlSearch {
+                        beta,
+                        num_samples,
+                        clip,
+                    } => hucrl_random_search_partial(
+                        &PartialPrediction::from_full(&pred),
+                        *beta,
+                        *num_samples,
+                        *clip,
+                        reward_at,
+                        &mut rng,
+                    )?,
+                };
+                (y, Some(pred))
             }
         };
-        let (n, t, d) = (states.nrows(), self.dims.output(), self.dims.state);
+        let (n, t) = (states.nrows(), self.dims.output());
         if let Some(norm) = &self.norm {
             // Draws put ~1e-9 of noise on a constant output: make it exact.
             for (j, _) in norm.constant_outputs.iter().enumerate().filter(|(_, c)| **c) {
@@ -702,7 +816,7 @@ impl HotGpModel {
         Ok(Rollout {
             next_states,
             rewards,
-            prediction: return_prediction.then_some(pred),
+            prediction: if return_prediction { pred } else { None },
         })
     }
 }
@@ -915,6 +1029,32 @@ fn to_raw(p: &mut Prediction, target: &Normalizer, nn: Option<(&Mat<f64>, &Mat<f
         for a in 0..t {
             for b in 0..t {
                 c[a * t + b] *= scale[a] * scale[b];
+            }
+        }
+    }
+}
+
+/// [`to_raw`] for a partial prediction.
+fn partial_to_raw(
+    p: &mut PartialPrediction,
+    target: &Normalizer,
+    nn: Option<(&Mat<f64>, &Mat<f64>)>,
+    residual: &Normalizer,
+) {
+    let t = p.t;
+    let with_cov = p.has_cov();
+    let mut scale = vec![0.0; t];
+    for i in 0..p.n {
+        for j in 0..t {
+            let (m, u) = nn.map_or((0.0, 1.0), |(m, u)| (m[(i, j)], u[(i, j)]));
+            scale[j] = target.std[j] * u * residual.std[j];
+            let v = &mut p.mean[i * t + j];
+            *v = target.mean[j] + target.std[j] * (m + u * residual.mean[j]) + scale[j] * *v;
+        }
+        if with_cov {
+            for j in 0..t {
+                p.var[i * t + j] *= scale[j] * scale[j];
+                p.reward_cov[i * t + j] *= scale[j] * scale[t - 1];
             }
         }
     }

@@ -45,3 +45,59 @@ impl Prediction {
         self.t - 1
     }
 }
+
+/// The parts of a predictive distribution that the rules without a per-point Cholesky
+/// read, so a rollout under them never forms the `n × T × T` covariance: the mean, the
+/// variances, and the covariance of every output with the reward.
+///
+/// Same layout conventions as [`Prediction`]: `mean[i * t + j]`, `var[i * t + j]` =
+/// `Σ_jj` and `reward_cov[i * t + j]` = `Σ_{j,t−1}` at point `i` (so
+/// `reward_cov[i * t + t − 1]` is the reward variance `Σ_rr`). `var` and `reward_cov` are
+/// empty for a mean-only prediction.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PartialPrediction {
+    /// Number of inputs.
+    pub n: usize,
+    /// Number of outputs, `T = d + 1`.
+    pub t: usize,
+    /// `n × t` means.
+    pub mean: Vec<f64>,
+    /// `n × t` variances (empty: mean only).
+    pub var: Vec<f64>,
+    /// `n × t` covariances with the reward (empty: mean only).
+    pub reward_cov: Vec<f64>,
+}
+
+impl PartialPrediction {
+    /// An all-zero prediction for `n` points of `t` outputs, with or without variances.
+    pub fn zeros(n: usize, t: usize, with_cov: bool) -> Self {
+        let k = if with_cov { n * t } else { 0 };
+        Self {
+            n,
+            t,
+            mean: vec![0.0; n * t],
+            var: vec![0.0; k],
+            reward_cov: vec![0.0; k],
+        }
+    }
+
+    /// Whether the variances and reward covariances are present.
+    pub fn has_cov(&self) -> bool {
+        !self.var.is_empty()
+    }
+
+    /// The parts of a full prediction.
+    pub fn from_full(p: &Prediction) -> Self {
+        let (n, t) = (p.n, p.t);
+        let mut out = Self::zeros(n, t, true);
+        out.mean.clone_from(&p.mean);
+        for i in 0..n {
+            let c = p.cov_of(i);
+            for j in 0..t {
+                out.var[i * t + j] = c[j * t + j];
+                out.reward_cov[i * t + j] = c[j * t + t - 1];
+            }
+        }
+        out
+    }
+}

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use super::{GpParams, Jitter};
 use crate::kernel::Matern52;
 use crate::linalg::{cholesky_jittered, gemm, solve_lower_transpose};
-use crate::{ModelError, Prediction};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 /// Rows predicted per block: bounds the `M × B` kernel buffers at large batches.
 const CHUNK: usize = 2048;
@@ -33,6 +33,10 @@ pub struct GpPredictor {
     at: Mat<f64>,
     /// `T² × Q`: column q is vec(a_q a_qᵀ).
     aa: Mat<f64>,
+    /// `T × Q`: row j is `a_qj²` (the diagonal of `a_q a_qᵀ`).
+    a_diag: Mat<f64>,
+    /// `T × Q`: row j is `a_qj a_q,T−1` (the last column of `a_q a_qᵀ`).
+    a_last: Mat<f64>,
     /// vec(Σn + ε_o I), length T².
     noise: Vec<f64>,
     latent_jitter: f64,
@@ -71,6 +75,8 @@ impl GpPredictor {
         let t = l.t;
         let at = a.transpose().to_owned();
         let aa = Mat::<f64>::from_fn(t * t, l.q, |ij, q| a[(q, ij / t)] * a[(q, ij % t)]);
+        let a_diag = Mat::<f64>::from_fn(t, l.q, |j, q| a[(q, j)] * a[(q, j)]);
+        let a_last = Mat::<f64>::from_fn(t, l.q, |j, q| a[(q, j)] * a[(q, t - 1)]);
         let sn = params.noise().covariance();
         let noise = (0..t * t)
             .map(|ij| sn[(ij / t, ij % t)] + if ij / t == ij % t { jitter.output } else { 0.0 })
@@ -79,6 +85,8 @@ impl GpPredictor {
             latents,
             at,
             aa,
+            a_diag,
+            a_last,
             noise,
             latent_jitter: jitter.latent,
             t,
@@ -110,9 +118,11 @@ impl GpPredictor {
         out
     }
 
-    fn predict_block(&self, x: MatRef<'_, f64>, start: usize, out: &mut Prediction) {
+    /// The mean and, if `with_var`, the marginal variance of every latent at the rows of
+    /// `x` (`Q × B` each; the variance is empty without `with_var`, which skips the
+    /// `M × M × B` GEMM per latent).
+    fn latent_moments(&self, x: MatRef<'_, f64>, with_var: bool) -> (Mat<f64>, Mat<f64>) {
         let b = x.nrows();
-        let t = self.t;
         let q = self.latents.len();
         let latent_jitter = self.latent_jitter;
         let per: Vec<(Vec<f64>, Vec<f64>)> = self
@@ -120,14 +130,19 @@ impl GpPredictor {
             .par_iter()
             .map(|lp| {
                 let k = lp.kernel.matrix_only(lp.z.as_ref(), x);
+                let mut mean = vec![0.0; b];
+                for j in 0..b {
+                    mean[j] = k.col_as_slice(j).iter().zip(&lp.w).map(|(a, c)| a * c).sum();
+                }
+                if !with_var {
+                    return (mean, Vec::new());
+                }
                 let mut qk = Mat::<f64>::zeros(k.nrows(), b);
                 gemm(&mut qk, false, lp.qm.as_ref(), k.as_ref(), 1.0);
-                let mut mean = vec![0.0; b];
                 let mut var = vec![0.0; b];
                 for j in 0..b {
                     let kc = k.col_as_slice(j);
                     let qc = qk.col_as_slice(j);
-                    mean[j] = kc.iter().zip(&lp.w).map(|(a, c)| a * c).sum();
                     let quad: f64 = kc.iter().zip(qc).map(|(a, c)| a * c).sum();
                     // Variance floor: round-off can push a tiny variance below zero.
                     var[j] = (lp.kernel.scale + quad).max(0.0) + latent_jitter;
@@ -136,7 +151,54 @@ impl GpPredictor {
             })
             .collect();
         let mg = Mat::<f64>::from_fn(q, b, |qi, j| per[qi].0[j]);
-        let vg = Mat::<f64>::from_fn(q, b, |qi, j| per[qi].1[j]);
+        let vg = if with_var {
+            Mat::<f64>::from_fn(q, b, |qi, j| per[qi].1[j])
+        } else {
+            Mat::<f64>::zeros(0, 0)
+        };
+        (mg, vg)
+    }
+
+    /// The mean, the variances and the covariances with the reward (the last output) at
+    /// the rows of `x`; with `with_cov` false, the mean only (no latent variance at all).
+    /// Never forms a `T × T` block: `O(T·Q)` per point instead of `O(T²·Q)`.
+    pub fn predict_partial(&self, x: MatRef<'_, f64>, with_cov: bool) -> PartialPrediction {
+        assert_eq!(x.ncols(), self.d, "input columns");
+        let (n, t) = (x.nrows(), self.t);
+        let mut out = PartialPrediction::zeros(n, t, with_cov);
+        let mut start = 0;
+        while start < n {
+            let end = (start + CHUNK).min(n);
+            let (mg, vg) = self.latent_moments(x.subrows(start, end - start), with_cov);
+            let b = end - start;
+            let mut mean = Mat::<f64>::zeros(t, b);
+            gemm(&mut mean, false, self.at.as_ref(), mg.as_ref(), 1.0);
+            for j in 0..b {
+                let i = start + j;
+                out.mean[i * t..(i + 1) * t].copy_from_slice(mean.col_as_slice(j));
+            }
+            if with_cov {
+                let mut var = Mat::<f64>::zeros(t, b);
+                gemm(&mut var, false, self.a_diag.as_ref(), vg.as_ref(), 1.0);
+                let mut last = Mat::<f64>::zeros(t, b);
+                gemm(&mut last, false, self.a_last.as_ref(), vg.as_ref(), 1.0);
+                for j in 0..b {
+                    let i = start + j;
+                    for k in 0..t {
+                        out.var[i * t + k] = var[(k, j)] + self.noise[k * t + k];
+                        out.reward_cov[i * t + k] = last[(k, j)] + self.noise[k * t + t - 1];
+                    }
+                }
+            }
+            start = end;
+        }
+        out
+    }
+
+    fn predict_block(&self, x: MatRef<'_, f64>, start: usize, out: &mut Prediction) {
+        let b = x.nrows();
+        let t = self.t;
+        let (mg, vg) = self.latent_moments(x, true);
         let mut mean = Mat::<f64>::zeros(t, b);
         gemm(&mut mean, false, self.at.as_ref(), mg.as_ref(), 1.0);
         let mut cov = Mat::<f64>::zeros(t * t, b);

@@ -13,7 +13,7 @@ use super::matmul::clear_upper_registers;
 use super::mlp::{GaussianMlp, MeanLogVar, MlpParams};
 use super::train::{check_data, EarlyStop, ValSet};
 use super::MlpConfig;
-use crate::{ModelError, Prediction};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 /// Size of the ensemble and the network/training settings of each member.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -262,6 +262,68 @@ impl GaussianEnsemble {
             }
         }
         Ok(pred)
+    }
+
+    /// [`Self::predict_assigned`] as a [`PartialPrediction`] (the covariance is diagonal, so
+    /// nothing is lost); without `with_cov` only the mean heads run.
+    pub fn predict_assigned_partial(
+        &self,
+        x: MatRef<'_, f64>,
+        assignment: &[usize],
+        with_cov: bool,
+    ) -> Result<PartialPrediction, ModelError> {
+        if assignment.len() != x.nrows() {
+            return Err(ModelError::Dimension {
+                what: "assignment",
+                expected: x.nrows(),
+                got: assignment.len(),
+            });
+        }
+        if let Some(&bad) = assignment.iter().find(|&&k| k >= self.members.len()) {
+            return Err(ModelError::InvalidParameter {
+                name: "assignment",
+                reason: format!("member {bad} out of range"),
+            });
+        }
+        let t = self.members[0].d_out();
+        let mut pred = PartialPrediction::zeros(x.nrows(), t, with_cov);
+        for (k, m) in self.members.iter().enumerate() {
+            let rows: Vec<usize> = (0..x.nrows()).filter(|&i| assignment[i] == k).collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let xs = Mat::from_fn(rows.len(), x.ncols(), |i, j| x[(rows[i], j)]);
+            let (mu, lv) = if with_cov {
+                let (mu, lv) = m.predict(xs.as_ref())?;
+                (mu, Some(lv))
+            } else {
+                (m.predict_mean(xs.as_ref())?, None)
+            };
+            for (r, &i) in rows.iter().enumerate() {
+                for j in 0..t {
+                    pred.mean[i * t + j] = mu[(r, j)];
+                }
+                if let Some(lv) = &lv {
+                    for j in 0..t {
+                        pred.var[i * t + j] = lv[(r, j)].exp();
+                    }
+                    pred.reward_cov[i * t + t - 1] = lv[(r, t - 1)].exp();
+                }
+            }
+        }
+        Ok(pred)
+    }
+
+    /// [`Self::predict_random_elite`] as a [`PartialPrediction`] (same elites for the same
+    /// `rng` state).
+    pub fn predict_random_elite_partial(
+        &self,
+        x: MatRef<'_, f64>,
+        rng: &mut ChaCha8Rng,
+        with_cov: bool,
+    ) -> Result<PartialPrediction, ModelError> {
+        let a = self.elite_assignment(x.nrows(), rng);
+        self.predict_assigned_partial(x, &a, with_cov)
     }
 
     /// Each row predicted by a uniformly random elite ([`Self::elite_assignment`]).

@@ -4,8 +4,8 @@
 use rand::Rng;
 
 use super::chol::{cholesky_jittered, forward_solve};
-use super::rules::{add_lower_times, ensure_finite, validate_prediction};
-use crate::{ModelError, Prediction};
+use super::rules::{add_lower_times, ensure_finite, validate_partial, validate_prediction};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 /// Reference default hallucination scale `β` (`hucrl_beta`).
 pub const HUCRL_DEFAULT_BETA: f64 = 0.001;
@@ -106,10 +106,31 @@ pub fn hucrl_random_search(
     beta: f64,
     num_samples: usize,
     clip: f64,
-    mut reward_at: impl FnMut(&[f64]) -> Result<Vec<f64>, ModelError>,
+    reward_at: impl FnMut(&[f64]) -> Result<Vec<f64>, ModelError>,
     rng: &mut impl Rng,
 ) -> Result<Vec<f64>, ModelError> {
     validate_prediction(pred)?;
+    hucrl_random_search_partial(
+        &PartialPrediction::from_full(pred),
+        beta,
+        num_samples,
+        clip,
+        reward_at,
+        rng,
+    )
+}
+
+/// [`hucrl_random_search`] from the parts of the prediction it reads (the means and the
+/// state variances), so the caller never forms the full covariance.
+pub fn hucrl_random_search_partial(
+    pred: &PartialPrediction,
+    beta: f64,
+    num_samples: usize,
+    clip: f64,
+    mut reward_at: impl FnMut(&[f64]) -> Result<Vec<f64>, ModelError>,
+    rng: &mut impl Rng,
+) -> Result<Vec<f64>, ModelError> {
+    validate_partial(pred, true)?;
     check_beta(beta)?;
     if clip.is_nan() || clip < 0.0 {
         return Err(ModelError::InvalidParameter {
@@ -122,11 +143,9 @@ pub fn hucrl_random_search(
     let mut mu_s = vec![0.0; n * d];
     let mut sigma_s = vec![0.0; n * d];
     for i in 0..n {
-        let m = pred.mean_of(i);
-        let c = pred.cov_of(i);
         for j in 0..d {
-            mu_s[i * d + j] = m[j];
-            sigma_s[i * d + j] = c[j * t + j].sqrt();
+            mu_s[i * d + j] = pred.mean[i * t + j];
+            sigma_s[i * d + j] = pred.var[i * t + j].sqrt();
         }
     }
     let mut score = |cand: &[f64]| -> Result<Vec<f64>, ModelError> {

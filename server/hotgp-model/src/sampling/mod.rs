@@ -45,6 +45,8 @@ pub mod truncnorm;
 #[cfg(test)]
 mod tests;
 
-pub use hucrl::{hucrl_random_search, HUCRL_DEFAULT_BETA, HUCRL_DEFAULT_CLIP, HUCRL_DEFAULT_NUM_SAMPLES};
-pub use rules::{draw, RewardScale, Rule};
+pub use hucrl::{
+    hucrl_random_search, hucrl_random_search_partial, HUCRL_DEFAULT_BETA, HUCRL_DEFAULT_CLIP, HUCRL_DEFAULT_NUM_SAMPLES,
+};
+pub use rules::{draw, draw_partial, partial_rule, RewardScale, Rule};
 pub use truncnorm::{open_uniform, TruncStdNormal};

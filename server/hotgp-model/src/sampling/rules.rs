@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use super::chol::cholesky_jittered;
 use super::hucrl::draw_hucrl;
 use super::truncnorm::TruncStdNormal;
-use crate::{ModelError, Prediction};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 /// What multiplies the standardized truncated draw `z` in the optimistic reward.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -96,11 +96,60 @@ pub fn draw(rule: &Rule, pred: &Prediction, eta: Option<&[f64]>, rng: &mut impl 
         Rule::HotGp {
             q_lo,
             q_hi,
-            sample_state,
+            sample_state: true,
             reward_scale,
         } => {
             let tn = TruncStdNormal::from_percentiles(q_lo, q_hi)?;
-            draw_hot_gp(pred, &tn, sample_state, reward_scale, rng)?
+            draw_hot_gp_sampled(pred, &tn, reward_scale, rng)?
+        }
+        // These read only the variances and the reward column.
+        Rule::HotGp { .. } | Rule::OptimisticIndependent { .. } => {
+            return draw_partial(rule, &PartialPrediction::from_full(pred), rng);
+        }
+        Rule::Hucrl { beta } => draw_hucrl(pred, beta, eta)?,
+    };
+    ensure_finite(&out, "sampled outputs")?;
+    Ok(out)
+}
+
+/// Whether `rule` can be drawn from a [`PartialPrediction`] (by [`draw_partial`]): `Mean`,
+/// `HotGp` without state sampling and `OptimisticIndependent`; `needs_cov` says whether
+/// it reads the variances.
+pub fn partial_rule(rule: &Rule) -> Option<bool> {
+    match rule {
+        Rule::Mean => Some(false),
+        Rule::HotGp {
+            sample_state: false, ..
+        }
+        | Rule::OptimisticIndependent { .. } => Some(true),
+        Rule::Sample | Rule::HotGp { .. } | Rule::Hucrl { .. } => None,
+    }
+}
+
+/// [`draw`] from the parts of a prediction, for the rules [`partial_rule`] accepts. The
+/// random stream and the result are those of `draw` on the full prediction the parts
+/// come from.
+///
+/// # Errors
+/// [`ModelError::InvalidParameter`] for another rule (it needs the full covariance) or a
+/// prediction without variances for a rule that reads them; otherwise as [`draw`].
+pub fn draw_partial(rule: &Rule, pred: &PartialPrediction, rng: &mut impl Rng) -> Result<Vec<f64>, ModelError> {
+    let Some(needs_cov) = partial_rule(rule) else {
+        return Err(ModelError::InvalidParameter {
+            name: "rule",
+            reason: "this rule needs the full covariance".into(),
+        });
+    };
+    validate_partial(pred, needs_cov)?;
+    let out = match *rule {
+        Rule::HotGp {
+            q_lo,
+            q_hi,
+            reward_scale,
+            ..
+        } => {
+            let tn = TruncStdNormal::from_percentiles(q_lo, q_hi)?;
+            draw_hot_gp_mean_state(pred, &tn, reward_scale, rng)
         }
         Rule::OptimisticIndependent {
             q_lo,
@@ -110,10 +159,66 @@ pub fn draw(rule: &Rule, pred: &Prediction, eta: Option<&[f64]>, rng: &mut impl 
             let tn = TruncStdNormal::from_percentiles(q_lo, q_hi)?;
             draw_optimistic_independent(pred, &tn, reward_scale, rng)
         }
-        Rule::Hucrl { beta } => draw_hucrl(pred, beta, eta)?,
+        _ => pred.mean.clone(),
     };
     ensure_finite(&out, "sampled outputs")?;
     Ok(out)
+}
+
+/// The checks of [`validate_prediction`] on a partial prediction.
+pub(crate) fn validate_partial(pred: &PartialPrediction, needs_cov: bool) -> Result<(), ModelError> {
+    let (n, t) = (pred.n, pred.t);
+    if t == 0 {
+        return Err(ModelError::Dimension {
+            what: "prediction outputs",
+            expected: 1,
+            got: 0,
+        });
+    }
+    if pred.mean.len() != n * t {
+        return Err(ModelError::Dimension {
+            what: "prediction mean",
+            expected: n * t,
+            got: pred.mean.len(),
+        });
+    }
+    ensure_finite(&pred.mean, "prediction mean")?;
+    if !needs_cov {
+        return Ok(());
+    }
+    for (what, v) in [
+        ("prediction variances", &pred.var),
+        ("prediction reward covariances", &pred.reward_cov),
+    ] {
+        if v.len() != n * t {
+            return Err(ModelError::Dimension {
+                what,
+                expected: n * t,
+                got: v.len(),
+            });
+        }
+        ensure_finite(v, what)?;
+    }
+    let r = t - 1;
+    for i in 0..n {
+        let srr = pred.var[i * t + r];
+        if srr <= 0.0 {
+            return Err(ModelError::InvalidParameter {
+                name: "prediction covariance",
+                reason: format!("reward variance at point {i} is {srr:e}; it must be > 0"),
+            });
+        }
+        if let Some(j) = (0..r).find(|&j| pred.var[i * t + j] < 0.0) {
+            return Err(ModelError::InvalidParameter {
+                name: "prediction covariance",
+                reason: format!(
+                    "variance of state output {j} at point {i} is {:e} < 0",
+                    pred.var[i * t + j]
+                ),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Shape, finiteness and variance checks shared by all rules.
@@ -224,34 +329,54 @@ fn reward_scale_of(srr: f64, scale: RewardScale) -> f64 {
     }
 }
 
-/// HOT-GP: `r' = μ_r + σ z`, `Δs = μ_s + Σ_sr (r' − μ_r)/Σ_rr` (+ conditional noise).
-fn draw_hot_gp(
+/// HOT-GP with conditional-mean states: `r' = μ_r + σ z`, `Δs = μ_s + Σ_sr (r' − μ_r)/Σ_rr`.
+fn draw_hot_gp_mean_state(
+    pred: &PartialPrediction,
+    tn: &TruncStdNormal,
+    scale: RewardScale,
+    rng: &mut impl Rng,
+) -> Vec<f64> {
+    let t = pred.t;
+    let d = t - 1;
+    let mut out = vec![0.0; pred.n * t];
+    for (i, y) in out.chunks_exact_mut(t).enumerate() {
+        let m = &pred.mean[i * t..(i + 1) * t];
+        let c = &pred.reward_cov[i * t..(i + 1) * t];
+        let srr = c[d];
+        let r = m[d] + reward_scale_of(srr, scale) * tn.sample(rng);
+        // Use the rounded r' so that Δs − μ_s = Σ_sr (r' − μ_r)/Σ_rr holds for the outputs.
+        let k = (r - m[d]) / srr;
+        for j in 0..d {
+            y[j] = m[j] + c[j] * k;
+        }
+        y[d] = r;
+    }
+    out
+}
+
+/// HOT-GP with sampled states: as [`draw_hot_gp_mean_state`], plus a draw from the
+/// conditional Gaussian of the state change given `r'`.
+fn draw_hot_gp_sampled(
     pred: &Prediction,
     tn: &TruncStdNormal,
-    sample_state: bool,
     scale: RewardScale,
     rng: &mut impl Rng,
 ) -> Result<Vec<f64>, ModelError> {
     let t = pred.t;
     let d = t - 1;
     let mut out = vec![0.0; pred.n * t];
-    let (mut l, mut xi) = if sample_state {
-        (vec![0.0; d * d], vec![0.0; d])
-    } else {
-        (Vec::new(), Vec::new())
-    };
+    let (mut l, mut xi) = (vec![0.0; d * d], vec![0.0; d]);
     for (i, y) in out.chunks_exact_mut(t).enumerate() {
         let m = pred.mean_of(i);
         let c = pred.cov_of(i);
         let srr = c[d * t + d];
         let r = m[d] + reward_scale_of(srr, scale) * tn.sample(rng);
-        // Use the rounded r' so that Δs − μ_s = Σ_sr (r' − μ_r)/Σ_rr holds for the outputs.
         let k = (r - m[d]) / srr;
         for j in 0..d {
             y[j] = m[j] + c[j * t + d] * k;
         }
         y[d] = r;
-        if sample_state && d > 0 {
+        if d > 0 {
             // Schur complement Σ_ss − Σ_sr Σ_srᵀ / Σ_rr (lower triangle).
             let schur = |a: usize, b: usize| c[a * t + b] - c[a * t + d] * c[b * t + d] / srr;
             cholesky_jittered(d, schur, &mut l).map_err(|(pivot, jitter)| ModelError::NotPositiveDefinite {
@@ -269,7 +394,7 @@ fn draw_hot_gp(
 
 /// Reward as in HOT-GP; `Δs_j = μ_j + sqrt(Σ_jj) ξ_j` independently.
 fn draw_optimistic_independent(
-    pred: &Prediction,
+    pred: &PartialPrediction,
     tn: &TruncStdNormal,
     scale: RewardScale,
     rng: &mut impl Rng,
@@ -278,13 +403,12 @@ fn draw_optimistic_independent(
     let d = t - 1;
     let mut out = vec![0.0; pred.n * t];
     for (i, y) in out.chunks_exact_mut(t).enumerate() {
-        let m = pred.mean_of(i);
-        let c = pred.cov_of(i);
-        let srr = c[d * t + d];
-        y[d] = m[d] + reward_scale_of(srr, scale) * tn.sample(rng);
+        let m = &pred.mean[i * t..(i + 1) * t];
+        let v = &pred.var[i * t..(i + 1) * t];
+        y[d] = m[d] + reward_scale_of(v[d], scale) * tn.sample(rng);
         for j in 0..d {
             let xi: f64 = rng.sample(StandardNormal);
-            y[j] = m[j] + c[j * t + j].sqrt() * xi;
+            y[j] = m[j] + v[j].sqrt() * xi;
         }
     }
     out
