@@ -87,7 +87,13 @@ pub fn to_model(rule: &pb::Rule) -> Result<RolloutRule, ServiceError> {
         }
         PbRule::HucrlSearch(h) => {
             non_negative("beta", h.beta)?;
-            non_negative("clip", h.clip)?;
+            // +inf is "no clipping" (as the client documents); NaN and negatives are not.
+            if h.clip.is_nan() || h.clip < 0.0 {
+                return Err(ServiceError::invalid(format!(
+                    "clip must be >= 0 (inf = no clipping), got {}",
+                    h.clip
+                )));
+            }
             RolloutRule::HucrlSearch {
                 beta: h.beta,
                 num_samples: h.num_samples as usize,
@@ -176,6 +182,21 @@ mod tests {
             }
         );
         assert!(!needs_eta(&search));
+        // clip = inf is "no clipping" (the client's documented spelling).
+        let unclipped = to_model(&wrap(PbRule::HucrlSearch(pb::HucrlSearchRule {
+            beta: 0.001,
+            num_samples: 5,
+            clip: f64::INFINITY,
+        })))
+        .unwrap();
+        assert_eq!(
+            unclipped,
+            RolloutRule::HucrlSearch {
+                beta: 0.001,
+                num_samples: 5,
+                clip: f64::INFINITY
+            }
+        );
     }
 
     #[test]
@@ -206,14 +227,17 @@ mod tests {
             code(PbRule::Hucrl(pb::HucrlRule { beta: -1.0 })),
             ErrorCode::InvalidArgument
         );
-        assert_eq!(
-            code(PbRule::HucrlSearch(pb::HucrlSearchRule {
-                beta: 0.1,
-                num_samples: 3,
-                clip: f64::INFINITY
-            })),
-            ErrorCode::InvalidArgument
-        );
+        for clip in [f64::NAN, -0.5, f64::NEG_INFINITY] {
+            assert_eq!(
+                code(PbRule::HucrlSearch(pb::HucrlSearchRule {
+                    beta: 0.1,
+                    num_samples: 3,
+                    clip
+                })),
+                ErrorCode::InvalidArgument,
+                "clip {clip}"
+            );
+        }
         assert_eq!(
             to_model(&pb::Rule { rule: None }).unwrap_err().code,
             ErrorCode::InvalidArgument
