@@ -30,6 +30,11 @@ class ErrorCode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     STORAGE: _ClassVar[ErrorCode]
     BAD_KEY: _ClassVar[ErrorCode]
     INTERNAL: _ClassVar[ErrorCode]
+    REQUEST_TOO_LARGE: _ClassVar[ErrorCode]
+    REPLY_TOO_LARGE: _ClassVar[ErrorCode]
+    BUSY: _ClassVar[ErrorCode]
+    TOO_MANY_MODELS: _ClassVar[ErrorCode]
+    LIMIT_EXCEEDED: _ClassVar[ErrorCode]
 
 class RewardScale(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -53,6 +58,11 @@ NUMERICAL: ErrorCode
 STORAGE: ErrorCode
 BAD_KEY: ErrorCode
 INTERNAL: ErrorCode
+REQUEST_TOO_LARGE: ErrorCode
+REPLY_TOO_LARGE: ErrorCode
+BUSY: ErrorCode
+TOO_MANY_MODELS: ErrorCode
+LIMIT_EXCEEDED: ErrorCode
 STD_DEV: RewardScale
 VARIANCE: RewardScale
 
@@ -179,14 +189,18 @@ class TransitionsRequest(_message.Message):
     def __init__(self, states: _Optional[_Union[Array, _Mapping]] = ..., actions: _Optional[_Union[Array, _Mapping]] = ..., next_states: _Optional[_Union[Array, _Mapping]] = ..., rewards: _Optional[_Union[Array, _Mapping]] = ...) -> None: ...
 
 class TransitionsResult(_message.Message):
-    __slots__ = ("accepted", "num_transitions", "created")
+    __slots__ = ("accepted", "num_transitions", "created", "num_evicted", "num_received")
     ACCEPTED_FIELD_NUMBER: _ClassVar[int]
     NUM_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
     CREATED_FIELD_NUMBER: _ClassVar[int]
+    NUM_EVICTED_FIELD_NUMBER: _ClassVar[int]
+    NUM_RECEIVED_FIELD_NUMBER: _ClassVar[int]
     accepted: int
     num_transitions: int
     created: bool
-    def __init__(self, accepted: _Optional[int] = ..., num_transitions: _Optional[int] = ..., created: _Optional[bool] = ...) -> None: ...
+    num_evicted: int
+    num_received: int
+    def __init__(self, accepted: _Optional[int] = ..., num_transitions: _Optional[int] = ..., created: _Optional[bool] = ..., num_evicted: _Optional[int] = ..., num_received: _Optional[int] = ...) -> None: ...
 
 class TransitionsResponse(_message.Message):
     __slots__ = ("version", "ok", "error")
@@ -297,7 +311,7 @@ class StatusRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelStatus(_message.Message):
-    __slots__ = ("model", "state_dim", "action_dim", "num_transitions", "version", "fitting", "last_fit", "config_json", "default_rule")
+    __slots__ = ("model", "state_dim", "action_dim", "num_transitions", "version", "fitting", "last_fit", "config_json", "default_rule", "num_evicted", "num_received")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     STATE_DIM_FIELD_NUMBER: _ClassVar[int]
     ACTION_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -307,6 +321,8 @@ class ModelStatus(_message.Message):
     LAST_FIT_FIELD_NUMBER: _ClassVar[int]
     CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_RULE_FIELD_NUMBER: _ClassVar[int]
+    NUM_EVICTED_FIELD_NUMBER: _ClassVar[int]
+    NUM_RECEIVED_FIELD_NUMBER: _ClassVar[int]
     model: str
     state_dim: int
     action_dim: int
@@ -316,7 +332,9 @@ class ModelStatus(_message.Message):
     last_fit: FitReport
     config_json: str
     default_rule: Rule
-    def __init__(self, model: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., num_transitions: _Optional[int] = ..., version: _Optional[int] = ..., fitting: _Optional[bool] = ..., last_fit: _Optional[_Union[FitReport, _Mapping]] = ..., config_json: _Optional[str] = ..., default_rule: _Optional[_Union[Rule, _Mapping]] = ...) -> None: ...
+    num_evicted: int
+    num_received: int
+    def __init__(self, model: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., num_transitions: _Optional[int] = ..., version: _Optional[int] = ..., fitting: _Optional[bool] = ..., last_fit: _Optional[_Union[FitReport, _Mapping]] = ..., config_json: _Optional[str] = ..., default_rule: _Optional[_Union[Rule, _Mapping]] = ..., num_evicted: _Optional[int] = ..., num_received: _Optional[int] = ...) -> None: ...
 
 class StatusResponse(_message.Message):
     __slots__ = ("version", "ok", "error")
@@ -327,3 +345,69 @@ class StatusResponse(_message.Message):
     ok: ModelStatus
     error: Error
     def __init__(self, version: _Optional[int] = ..., ok: _Optional[_Union[ModelStatus, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...
+
+class DeleteRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class DeleteResult(_message.Message):
+    __slots__ = ("num_transitions",)
+    NUM_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    num_transitions: int
+    def __init__(self, num_transitions: _Optional[int] = ...) -> None: ...
+
+class DeleteResponse(_message.Message):
+    __slots__ = ("version", "ok", "error")
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    OK_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    version: int
+    ok: DeleteResult
+    error: Error
+    def __init__(self, version: _Optional[int] = ..., ok: _Optional[_Union[DeleteResult, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...
+
+class ListRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class ModelInfo(_message.Message):
+    __slots__ = ("model", "state_dim", "action_dim", "num_transitions", "version", "created_unix", "last_used_unix", "bytes", "loaded", "num_evicted", "num_received")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    STATE_DIM_FIELD_NUMBER: _ClassVar[int]
+    ACTION_DIM_FIELD_NUMBER: _ClassVar[int]
+    NUM_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    CREATED_UNIX_FIELD_NUMBER: _ClassVar[int]
+    LAST_USED_UNIX_FIELD_NUMBER: _ClassVar[int]
+    BYTES_FIELD_NUMBER: _ClassVar[int]
+    LOADED_FIELD_NUMBER: _ClassVar[int]
+    NUM_EVICTED_FIELD_NUMBER: _ClassVar[int]
+    NUM_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    state_dim: int
+    action_dim: int
+    num_transitions: int
+    version: int
+    created_unix: float
+    last_used_unix: float
+    bytes: int
+    loaded: bool
+    num_evicted: int
+    num_received: int
+    def __init__(self, model: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., num_transitions: _Optional[int] = ..., version: _Optional[int] = ..., created_unix: _Optional[float] = ..., last_used_unix: _Optional[float] = ..., bytes: _Optional[int] = ..., loaded: _Optional[bool] = ..., num_evicted: _Optional[int] = ..., num_received: _Optional[int] = ...) -> None: ...
+
+class ModelList(_message.Message):
+    __slots__ = ("models",)
+    MODELS_FIELD_NUMBER: _ClassVar[int]
+    models: _containers.RepeatedCompositeFieldContainer[ModelInfo]
+    def __init__(self, models: _Optional[_Iterable[_Union[ModelInfo, _Mapping]]] = ...) -> None: ...
+
+class ListResponse(_message.Message):
+    __slots__ = ("version", "ok", "error")
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    OK_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    version: int
+    ok: ModelList
+    error: Error
+    def __init__(self, version: _Optional[int] = ..., ok: _Optional[_Union[ModelList, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...

@@ -17,8 +17,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.n > 0 && args.reps > 0, "--n and --reps must be at least 1");
     let db = args.data_dir.join(crate::storage::DB_FILE);
     anyhow::ensure!(db.exists(), "{} does not exist", db.display());
-    let service =
-        Service::open(&args.data_dir, usize::MAX).with_context(|| format!("opening {}", args.data_dir.display()))?;
+    let service = Service::open(&args.data_dir, crate::config::Limits::default())
+        .with_context(|| format!("opening {}", args.data_dir.display()))?;
     let model = service
         .model(&args.model)
         .with_context(|| format!("no model {:?} in {}", args.model, args.data_dir.display()))?;
@@ -29,7 +29,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
     let rows: Vec<usize> = (0..args.n).map(|_| rng.random_range(0..total)).collect();
     let (s, a) = model.sample_inputs(&rows);
-    let (d, m) = (model.dims.state, model.dims.action);
+    let (d, m) = (model.dims().state, model.dims().action);
     let states = array::to_mat(args.n, d, &s);
     let actions = array::to_mat(args.n, m, &a);
     let rule = rules::to_model(&rules::default_rule())?;

@@ -10,10 +10,164 @@ use serde::Deserialize;
 
 pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 pub const DEFAULT_DATA_DIR: &str = "./hotgpd-data";
-/// Rows per transitions or rollout request; bounds the memory one request can take.
-pub const DEFAULT_MAX_BATCH: usize = 1_000_000;
 pub const DEFAULT_KEY_PREFIX: &str = "hotgp";
 pub const DEFAULT_LOG: &str = "info";
+/// Seconds a model may go untouched before its data and weights leave memory.
+pub const DEFAULT_IDLE_UNLOAD_SECS: u64 = 600;
+/// Bytes kept free under Zenoh's message size limit for the reply's own framing (key
+/// expression, encoding, timestamps): a payload of `limit − headroom` always fits.
+pub const ZENOH_FRAMING_HEADROOM: usize = 64 * 1024;
+/// Zenoh's `transport/link/rx/max_message_size` default (1 GiB in zenoh 1.10.2's
+/// DEFAULT_CONFIG.json5): a fragmented message larger than this is dropped by the
+/// receiver, silently. Used when the Zenoh config does not say.
+pub const ZENOH_DEFAULT_MAX_MESSAGE_SIZE: usize = 1 << 30;
+
+/// Declares every bound once: the [`Limits`] struct and its defaults, the `--max-*` flags
+/// ([`LimitArgs`]), the `[limits]` table of the config file ([`FileLimits`]) and the table
+/// printed in the README ([`Limits::TABLE`]).
+macro_rules! limits {
+    ($( $name:ident = $default:literal, $unit:literal, $help:literal; )*) => {
+        /// Every size bound hotgpd enforces. Each is a flag (`--max-models`) and a key of
+        /// the config file's `[limits]` table; a request past one gets a typed error
+        /// before anything large is allocated.
+        #[derive(Clone, Debug, PartialEq, Eq)]
+        pub struct Limits {
+            $( #[doc = $help] pub $name: usize, )*
+        }
+
+        impl Default for Limits {
+            fn default() -> Self {
+                Self { $( $name: $default, )* }
+            }
+        }
+
+        /// The `--max-*` flags (unset: the file's value, else the default).
+        #[derive(Clone, Debug, Default, Args)]
+        pub struct LimitArgs {
+            $(
+                #[arg(long, value_name = $unit, help = concat!($help, " [default: ", stringify!($default), "]"))]
+                pub $name: Option<usize>,
+            )*
+        }
+
+        /// The config file's `[limits]` table (unknown keys are errors).
+        #[derive(Clone, Debug, Default, Deserialize, PartialEq)]
+        #[serde(deny_unknown_fields)]
+        pub struct FileLimits {
+            $( pub $name: Option<usize>, )*
+        }
+
+        impl Limits {
+            /// Defaults, then the file, then the flags.
+            pub fn resolve(args: &LimitArgs, file: &FileLimits) -> Self {
+                let d = Self::default();
+                Self { $( $name: args.$name.or(file.$name).unwrap_or(d.$name), )* }
+            }
+
+            /// `(name, default, unit, help)` of every limit, in declaration order.
+            pub const TABLE: &'static [(&'static str, usize, &'static str, &'static str)] =
+                &[ $( (stringify!($name), $default, $unit, $help), )* ];
+
+            /// Calls `f(name, value)` for every limit.
+            pub fn for_each(&self, mut f: impl FnMut(&'static str, usize)) {
+                $( f(stringify!($name), self.$name); )*
+            }
+        }
+    };
+}
+
+limits! {
+    max_request_bytes = 134_217_728, "BYTES",
+        "Largest request payload, checked on the raw bytes before decoding (REQUEST_TOO_LARGE). 128 MiB: a 100k-row HalfCheetah push is 33 MB";
+    max_batch = 100_000, "ROWS",
+        "Most rows in one transitions or rollout request (BATCH_TOO_LARGE)";
+    max_reply_bytes = 536_870_912, "BYTES",
+        "Largest reply; also capped at Zenoh's transport/link/rx/max_message_size less 64 KiB (REPLY_TOO_LARGE, never silence). 512 MiB";
+    max_rollout_bytes = 1_073_741_824, "BYTES",
+        "Largest working memory one rollout may need by the server's estimate (rows x (inputs + mean + the covariance its rule builds + the reply)), refused before computing (BATCH_TOO_LARGE). 1 GiB";
+    max_models = 1_000, "N",
+        "Most models this server stores; creating one more is TOO_MANY_MODELS";
+    max_concurrent_fits = 2, "N",
+        "Fits running at once over all models (one fit per model at a time regardless)";
+    max_queued_fits = 64, "N",
+        "Models whose fit waits for a free fit slot; a fit request past it is BUSY";
+    max_concurrent_rollouts = 4, "N",
+        "Rollouts computing at once";
+    max_queued_rollouts = 64, "N",
+        "Rollouts waiting for a free rollout slot; one more is BUSY";
+    max_state_dim = 512, "N",
+        "Largest state_dim (Humanoid-v5: 348) (LIMIT_EXCEEDED)";
+    max_action_dim = 128, "N",
+        "Largest action_dim (LIMIT_EXCEEDED)";
+    max_hidden = 2_048, "N",
+        "Widest MLP hidden layer, mlp.hidden and ensemble.mlp.hidden (LIMIT_EXCEEDED)";
+    max_layers = 16, "N",
+        "Most MLP hidden layers (LIMIT_EXCEEDED)";
+    max_members = 32, "N",
+        "Most ensemble members, ensemble.members (elites <= members) (LIMIT_EXCEEDED)";
+    max_nn_params = 20_000_000, "N",
+        "Most NN weights of one model over the mean MLP and every ensemble member (each costs 24 bytes with Adam's moments) (LIMIT_EXCEEDED)";
+    max_inducing = 4_096, "N",
+        "Most inducing points per latent, gp.num_inducing (LIMIT_EXCEEDED)";
+    max_latents = 1_024, "N",
+        "Most GP latents, gp.num_latents (default: one per output), and gp.noise_rank (LIMIT_EXCEEDED)";
+    max_gp_elements = 67_108_864, "N",
+        "Most f64s of one GP's kernel matrices, latents x num_inducing x (num_inducing + gp_subsample) (LIMIT_EXCEEDED). 512 MiB";
+    max_gp_subsample = 20_000, "N",
+        "Largest gp_subsample, residuals the GP is fit to (LIMIT_EXCEEDED)";
+    max_epochs = 10_000, "N",
+        "Largest mlp.max_epochs, ensemble.mlp.max_epochs, gp.max_epochs, gp.min_epochs, gp.max_iters, gp.kmeans_iters (LIMIT_EXCEEDED)";
+    max_transitions = 2_000_000, "ROWS",
+        "Largest per-model FIFO capacity a model config may ask for, max_transitions (default 110000) (LIMIT_EXCEEDED)";
+    max_hucrl_samples = 64, "N",
+        "Largest hucrl_search.num_samples: each sample is one more prediction of every row (LIMIT_EXCEEDED)";
+}
+
+/// Zenoh's receive limit in `c` (`transport/link/rx/max_message_size`): a larger message
+/// is dropped by the receiving side without an error.
+pub fn zenoh_max_message_size(c: &zenoh::Config) -> usize {
+    c.get_json("transport/link/rx/max_message_size")
+        .ok()
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(ZENOH_DEFAULT_MAX_MESSAGE_SIZE)
+}
+
+impl Limits {
+    /// These limits with the request and reply caps lowered to what a Zenoh link whose
+    /// `max_message_size` is `transport_max` delivers (less [`ZENOH_FRAMING_HEADROOM`]):
+    /// a reply the transport would drop becomes REPLY_TOO_LARGE instead. The peers'
+    /// limits are assumed to be this one (Zenoh's default unless configured).
+    pub fn within_transport(mut self, transport_max: usize) -> Self {
+        let cap = transport_max.saturating_sub(ZENOH_FRAMING_HEADROOM).max(1);
+        self.max_reply_bytes = self.max_reply_bytes.min(cap);
+        self.max_request_bytes = self.max_request_bytes.min(cap);
+        self
+    }
+
+    /// Every limit must be at least 1, except the queue lengths (0: no queue, BUSY as
+    /// soon as every slot is taken).
+    pub fn validate(&self) -> anyhow::Result<()> {
+        for &(name, _, _, _) in Self::TABLE {
+            let value = self.get(name).unwrap_or(0);
+            let may_be_zero = matches!(name, "max_queued_fits" | "max_queued_rollouts");
+            if value == 0 && !may_be_zero {
+                anyhow::bail!("limit {name} must be at least 1");
+            }
+        }
+        Ok(())
+    }
+
+    /// A limit by name.
+    pub fn get(&self, name: &str) -> Option<usize> {
+        let mut out = None;
+        self.for_each(|n, v| {
+            if n == name {
+                out = Some(v);
+            }
+        });
+        out
+    }
+}
 
 #[derive(Debug, Parser)]
 #[command(
@@ -33,7 +187,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Serve the models in the data directory (the default).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Time HotGpModel::rollout in-process on a stored model (the Zenoh overhead baseline).
     InprocBench(BenchArgs),
 }
@@ -53,15 +207,21 @@ pub struct ServeArgs {
     /// A hotgpd.toml with any of these settings (flags override it)
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Most rows in one transitions or rollout request [default: 1000000]
-    #[arg(long)]
-    pub max_batch: Option<usize>,
     /// First chunk(s) of every key expression [default: hotgp]
     #[arg(long)]
     pub key_prefix: Option<String>,
     /// tracing filter, e.g. info or hotgpd=debug,zenoh=warn [default: info]
     #[arg(long)]
     pub log: Option<String>,
+    /// Seconds without a request after which a model's data and weights leave memory
+    /// (loaded back from SQLite on its next request) [default: 600]
+    #[arg(long, value_name = "SECONDS")]
+    pub idle_unload_secs: Option<u64>,
+    #[command(
+        flatten,
+        next_help_heading = "Limits (each also a key of the config file's [limits] table)"
+    )]
+    pub limits: LimitArgs,
 }
 
 #[derive(Clone, Debug, Args)]
@@ -93,9 +253,11 @@ pub struct FileConfig {
     pub listen: Option<String>,
     pub data_dir: Option<PathBuf>,
     pub zenoh_config: Option<PathBuf>,
-    pub max_batch: Option<usize>,
     pub key_prefix: Option<String>,
     pub log: Option<String>,
+    pub idle_unload_secs: Option<u64>,
+    #[serde(default)]
+    pub limits: FileLimits,
 }
 
 impl FileConfig {
@@ -111,9 +273,10 @@ pub struct Settings {
     pub listen: String,
     pub data_dir: PathBuf,
     pub zenoh_config: Option<PathBuf>,
-    pub max_batch: usize,
     pub key_prefix: String,
     pub log: String,
+    pub idle_unload_secs: u64,
+    pub limits: Limits,
 }
 
 impl Default for Settings {
@@ -122,9 +285,10 @@ impl Default for Settings {
             listen: DEFAULT_LISTEN.into(),
             data_dir: DEFAULT_DATA_DIR.into(),
             zenoh_config: None,
-            max_batch: DEFAULT_MAX_BATCH,
             key_prefix: DEFAULT_KEY_PREFIX.into(),
             log: DEFAULT_LOG.into(),
+            idle_unload_secs: DEFAULT_IDLE_UNLOAD_SECS,
+            limits: Limits::default(),
         }
     }
 }
@@ -141,17 +305,22 @@ impl Settings {
             listen: args.listen.clone().or(file.listen).unwrap_or(d.listen),
             data_dir: args.data_dir.clone().or(file.data_dir).unwrap_or(d.data_dir),
             zenoh_config: args.zenoh_config.clone().or(file.zenoh_config),
-            max_batch: args.max_batch.or(file.max_batch).unwrap_or(d.max_batch),
             key_prefix: args.key_prefix.clone().or(file.key_prefix).unwrap_or(d.key_prefix),
             log: args.log.clone().or(file.log).unwrap_or(d.log),
+            idle_unload_secs: args
+                .idle_unload_secs
+                .or(file.idle_unload_secs)
+                .unwrap_or(d.idle_unload_secs),
+            limits: Limits::resolve(&args.limits, &file.limits),
         };
         s.validate()?;
         Ok(s)
     }
 
     fn validate(&self) -> anyhow::Result<()> {
-        if self.max_batch == 0 {
-            anyhow::bail!("max_batch must be at least 1");
+        self.limits.validate()?;
+        if self.idle_unload_secs == 0 {
+            anyhow::bail!("idle_unload_secs must be at least 1");
         }
         let p = &self.key_prefix;
         let chunk_ok = |c: &str| !c.is_empty() && !c.contains(['*', '$', '?', '#']);
@@ -202,23 +371,58 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(Settings::resolve(&args).unwrap(), Settings::default());
+        let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("hotgpd.toml")).unwrap();
+        for (name, default, _, _) in Limits::TABLE {
+            assert!(
+                text.contains(&format!("\n{name} = {default}\n")),
+                "hotgpd.toml lists {name} = {default}"
+            );
+        }
+    }
+
+    #[test]
+    fn limits_are_capped_by_the_transport() {
+        let l = Limits::default().within_transport(1 << 20);
+        assert_eq!(l.max_reply_bytes, (1 << 20) - ZENOH_FRAMING_HEADROOM);
+        assert_eq!(l.max_request_bytes, (1 << 20) - ZENOH_FRAMING_HEADROOM);
+        let d = Limits::default().within_transport(ZENOH_DEFAULT_MAX_MESSAGE_SIZE);
+        assert_eq!(d.max_reply_bytes, Limits::default().max_reply_bytes);
+        let mut c = zenoh::Config::default();
+        assert_eq!(zenoh_max_message_size(&c), ZENOH_DEFAULT_MAX_MESSAGE_SIZE);
+        c.insert_json5("transport/link/rx/max_message_size", "1048576").unwrap();
+        assert_eq!(zenoh_max_message_size(&c), 1 << 20);
     }
 
     #[test]
     fn flags_override_file_override_defaults() {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("h.toml");
-        std::fs::write(&file, "max_batch = 10\nkey_prefix = \"a/b\"\n").unwrap();
+        std::fs::write(
+            &file,
+            "key_prefix = \"a/b\"\n[limits]\nmax_batch = 10\nmax_models = 7\n",
+        )
+        .unwrap();
         let args = ServeArgs {
             config: Some(file.clone()),
-            max_batch: Some(20),
+            limits: LimitArgs {
+                max_batch: Some(20),
+                ..Default::default()
+            },
             ..Default::default()
         };
         let s = Settings::resolve(&args).unwrap();
-        assert_eq!((s.max_batch, s.key_prefix.as_str()), (20, "a/b"));
+        assert_eq!((s.limits.max_batch, s.key_prefix.as_str()), (20, "a/b"));
+        assert_eq!(s.limits.max_models, 7);
+        assert_eq!(s.limits.max_hidden, Limits::default().max_hidden);
         assert_eq!(s.listen, DEFAULT_LISTEN);
         std::fs::write(&file, "max_btach = 10\n").unwrap();
         assert!(Settings::resolve(&args).is_err(), "unknown keys are rejected");
+        std::fs::write(&file, "[limits]\nmax_modles = 10\n").unwrap();
+        assert!(Settings::resolve(&args).is_err(), "unknown limits are rejected");
+        std::fs::write(&file, "[limits]\nmax_models = 0\n").unwrap();
+        assert!(Settings::resolve(&args).is_err(), "a zero limit is rejected");
+        std::fs::write(&file, "[limits]\nmax_queued_fits = 0\n").unwrap();
+        assert!(Settings::resolve(&args).is_ok(), "an empty queue is allowed");
         let bad = ServeArgs {
             key_prefix: Some("hotgp/*".into()),
             ..Default::default()

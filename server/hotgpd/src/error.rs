@@ -85,3 +85,15 @@ impl From<rusqlite::Error> for ServiceError {
         Self::storage(e)
     }
 }
+
+impl From<crate::storage::StoreError> for ServiceError {
+    fn from(e: crate::storage::StoreError) -> Self {
+        match e {
+            crate::storage::StoreError::Sqlite(e) => Self::storage(e),
+            crate::storage::StoreError::Gone(name) => Self::new(
+                ErrorCode::UnknownModel,
+                format!("model {name:?} was deleted; nothing was written"),
+            ),
+        }
+    }
+}

@@ -1,8 +1,8 @@
 //! # hotgpd
 //!
 //! The HOT-GP model server: Zenoh queryables `<prefix>/<model>/{create,transitions,fit,
-//! rollout,status}` over the `hotgp-model` library, with transitions and snapshots in
-//! SQLite. `main.rs` is thin: it parses flags ([`config`]), opens the [`service::Service`]
+//! rollout,status,delete}` and `<prefix>/list` over the `hotgp-model` library, with
+//! transitions and snapshots in SQLite. `main.rs` is thin: it parses flags ([`config`]), opens the [`service::Service`]
 //! and calls [`server::run`].
 
 pub mod array;
@@ -10,6 +10,8 @@ pub mod bench;
 pub mod config;
 pub mod error;
 pub mod fitqueue;
+pub mod gate;
+pub mod modelconf;
 pub mod pb;
 pub mod report;
 pub mod rules;

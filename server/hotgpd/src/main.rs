@@ -30,7 +30,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         None => serve(&cli.serve),
-        Some(Command::Serve(args)) => serve(args),
+        Some(Command::Serve(args)) => serve(args.as_ref()),
         Some(Command::InprocBench(args)) => init_logging(&args.log).and_then(|()| hotgpd::bench::run(args)),
     };
     match result {
@@ -46,15 +46,17 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     let settings = Settings::resolve(args)?;
     init_logging(&settings.log)?;
     let zenoh_config = settings.zenoh_config()?;
+    let transport_max = hotgpd::config::zenoh_max_message_size(&zenoh_config);
+    let limits = settings.limits.clone().within_transport(transport_max);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("hotgpd")
         .build()?;
     let served = runtime.block_on(async {
         let data_dir = settings.data_dir.clone();
-        let max_batch = settings.max_batch;
-        // Restoring reads every model's data and snapshot from disk: blocking work.
-        let service = tokio::task::spawn_blocking(move || Service::open(&data_dir, max_batch)).await??;
+        let service_limits = limits.clone();
+        // Opening reads the index of the stored models from disk: blocking work.
+        let service = tokio::task::spawn_blocking(move || Service::open(&data_dir, service_limits)).await??;
         let service = Arc::new(service);
         let listen = zenoh_config.get_json("listen/endpoints").unwrap_or_default();
         let mode = zenoh_config.get_json("mode").unwrap_or_default();
@@ -67,16 +69,23 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             data_dir = %settings.data_dir.display(),
             database = %service.store().path().display(),
             models = service.model_names().len(),
-            max_batch = settings.max_batch,
+            max_batch = limits.max_batch,
+            max_request_bytes = limits.max_request_bytes,
+            max_reply_bytes = limits.max_reply_bytes,
+            zenoh_max_message_size = transport_max,
+            idle_unload_secs = settings.idle_unload_secs,
             "hotgpd started"
         );
         hotgpd::server::run(
             session,
             Arc::clone(&service),
             settings.key_prefix.clone(),
+            std::time::Duration::from_secs(settings.idle_unload_secs),
             shutdown_signal(),
         )
         .await?;
+        let svc = Arc::clone(&service);
+        tokio::task::spawn_blocking(move || svc.persist_all_last_used()).await?;
         drop(service);
         tracing::info!("stopped");
         anyhow::Ok(())

@@ -6,6 +6,14 @@
 //! own per-model threads ([`Service::fit`]). So the Zenoh runtime is never blocked by model
 //! math or disk.
 //!
+//! Idle models: a sweeper task unloads models that no request used for `idle_unload`
+//! ([`Service::unload_idle`], on a blocking thread) every `idle_unload / 4` (at most 30 s).
+//!
+//! Sizes: a request's payload is measured before it is copied or decoded
+//! (REQUEST_TOO_LARGE), every reply's encoded size before it is encoded (REPLY_TOO_LARGE;
+//! the service caps its reply limit at Zenoh's message size limit, so a reply is never
+//! dropped silently by the transport).
+//!
 //! Shutdown: when `shutdown` resolves, the receive loops stop taking queries, the
 //! queryables are undeclared, requests waiting for a fit are answered with an error,
 //! in-flight handlers (transitions commits, rollouts) get [`SHUTDOWN_GRACE`] to finish and
@@ -23,7 +31,7 @@ use zenoh::Session;
 
 use crate::error::ServiceError;
 use crate::pb;
-use crate::service::{parse_key, Op, Service};
+use crate::service::{check_request_size, list_key, parse_key, Op, Service};
 
 /// How long in-flight handlers may take to finish after a shutdown signal.
 pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
@@ -33,17 +41,22 @@ pub async fn run(
     session: Session,
     service: Arc<Service>,
     prefix: String,
+    idle_unload: Duration,
     shutdown: impl Future<Output = ()>,
 ) -> anyhow::Result<()> {
     let (stop_tx, stop_rx) = watch::channel(false);
-    // One queryable per operation, plus a catch-all `<prefix>/**` that answers BAD_KEY.
-    // Exactly one of them replies to any key: an operation's queryable only when the key
-    // parses, the catch-all only when it does not (see `handle`).
+    // One queryable per operation, the listing's, plus a catch-all `<prefix>/**` that
+    // answers BAD_KEY. Exactly one of them replies to any key: an operation's queryable
+    // only when the key parses, the listing's only for its own key, the catch-all only
+    // when neither (see `handle`).
     let mut queryables = Vec::new();
     let keys = Op::ALL
         .into_iter()
-        .map(|op| (Some(op), format!("{prefix}/*/{}", op.as_str())))
-        .chain([(None, format!("{prefix}/**"))]);
+        .map(|op| (Queryable::Model(op), format!("{prefix}/*/{}", op.as_str())))
+        .chain([
+            (Queryable::List, list_key(&prefix)),
+            (Queryable::CatchAll, format!("{prefix}/**")),
+        ]);
     for (op, key) in keys {
         let q = session
             .declare_queryable(key.clone())
@@ -52,10 +65,15 @@ pub async fn run(
         tracing::debug!(%key, "queryable declared");
         queryables.push((op, q));
     }
-    tracing::info!(prefix = %prefix, "serving {}/<model>/{{create,transitions,fit,rollout,status}}", prefix);
+    tracing::info!(
+        prefix = %prefix,
+        "serving {prefix}/<model>/{{create,transitions,fit,rollout,status,delete}} and {prefix}/list"
+    );
 
-    // All queries from the five queryables, in one stream.
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Option<Op>, Query)>();
+    let sweeper = tokio::spawn(sweep_idle(Arc::clone(&service), idle_unload));
+
+    // All queries from every queryable, in one stream.
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Queryable, Query)>();
     let mut receivers = JoinSet::new();
     for (op, q) in &queryables {
         let (op, handler, tx) = (*op, q.handler().clone(), tx.clone());
@@ -87,9 +105,10 @@ pub async fn run(
 
     tracing::info!(in_flight = handlers.len(), "shutting down");
     receivers.abort_all();
-    for (op, q) in queryables {
+    sweeper.abort();
+    for (which, q) in queryables {
         if let Err(e) = q.undeclare().await {
-            tracing::warn!(op = op.map_or("**", Op::as_str), "undeclaring queryable: {e}");
+            tracing::warn!(queryable = ?which, "undeclaring queryable: {e}");
         }
     }
     // Queries taken but not yet started still get their reply.
@@ -113,23 +132,71 @@ pub async fn run(
     Ok(())
 }
 
-/// Answers one query, exactly once over all queryables: `op` is the queryable's operation,
-/// `None` for the catch-all. Dropping a query without a reply just ends this queryable's
-/// part in it.
-async fn handle(service: Arc<Service>, prefix: String, op: Option<Op>, query: Query, mut stop: watch::Receiver<bool>) {
+/// Which queryable a query came through.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Queryable {
+    Model(Op),
+    List,
+    CatchAll,
+}
+
+/// Unloads idle models every `idle / 4` (at most every 30 s, at least every second).
+async fn sweep_idle(service: Arc<Service>, idle: Duration) {
+    let every = (idle / 4).clamp(Duration::from_secs(1), Duration::from_secs(30));
+    let mut tick = tokio::time::interval(every);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let svc = Arc::clone(&service);
+        let secs = idle.as_secs_f64();
+        match tokio::task::spawn_blocking(move || svc.unload_idle(secs)).await {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(models = n, "unloaded idle models"),
+            Err(e) => tracing::error!("idle sweep failed: {e}"),
+        }
+    }
+}
+
+/// Answers one query, exactly once over all queryables. Dropping a query without a reply
+/// just ends this queryable's part in it.
+async fn handle(
+    service: Arc<Service>,
+    prefix: String,
+    which: Queryable,
+    query: Query,
+    mut stop: watch::Receiver<bool>,
+) {
     let key = query.key_expr().as_str().to_string();
+    let is_list = key == list_key(&prefix);
     let parsed = parse_key(&prefix, &key);
-    let (op, model) = match (op, parsed) {
-        (Some(op), Ok((model, _))) => (op, model.to_string()),
-        // A bad key is the catch-all's to answer.
-        (Some(_), Err(_)) | (None, Ok(_)) => return,
-        (None, Err(e)) => {
+    let (op, model) = match (which, parsed) {
+        (Queryable::Model(op), Ok((model, _))) => (Some(op), model.to_string()),
+        (Queryable::List, _) if is_list => (None, String::new()),
+        (Queryable::CatchAll, Err(e)) if !is_list => {
             tracing::debug!(%key, "{e}");
-            send(&query, &key, Op::Status, Service::error_reply(None, &e)).await;
+            send(&query, &key, "**", Service::error_reply(None, &e)).await;
             return;
         }
+        // Someone else's to answer.
+        _ => return,
     };
+    let label = op.map_or("list", Op::as_str);
+    // Measured before the payload is copied or decoded.
+    let size = query.payload().map_or(0, |p| p.len());
+    if let Err(e) = check_request_size(size, service.limits()) {
+        send(&query, &key, label, Service::error_reply(op, &e)).await;
+        return;
+    }
     let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let Some(op) = op else {
+        let svc = Arc::clone(&service);
+        let reply = match tokio::task::spawn_blocking(move || svc.handle_list(&payload)).await {
+            Ok(bytes) => bytes,
+            Err(e) => Service::error_reply(None, &ServiceError::internal(format!("handler failed: {e}"))),
+        };
+        send(&query, &key, label, reply).await;
+        return;
+    };
     let reply = match op {
         // Queueing takes the model registry's lock, which a create may hold across
         // an fsync: do it on a blocking thread, then wait for the fit here.
@@ -138,7 +205,7 @@ async fn handle(service: Arc<Service>, prefix: String, op: Option<Op>, query: Qu
             Ok(rx) => {
                 tokio::select! {
                     r = rx => match r {
-                        Ok(resp) => resp.encode_to_vec(),
+                        Ok(resp) => service.encode_fit(&resp),
                         Err(_) => Service::error_reply(Some(op), &ServiceError::internal("the fit worker went away")),
                     },
                     _ = stop.wait_for(|s| *s) => Service::error_reply(
@@ -156,11 +223,11 @@ async fn handle(service: Arc<Service>, prefix: String, op: Option<Op>, query: Qu
             }
         }
     };
-    send(&query, &key, op, reply).await;
+    send(&query, &key, label, reply).await;
 }
 
-async fn send(query: &Query, key: &str, op: Op, reply: Vec<u8>) {
-    log_outcome(op, key, &reply);
+async fn send(query: &Query, key: &str, label: &str, reply: Vec<u8>) {
+    log_outcome(label, key, &reply);
     if let Err(e) = query.reply(query.key_expr().clone(), reply.clone()).await {
         // A wildcard query key cannot carry a reply sample; an error reply always can.
         tracing::debug!(%key, "reply failed ({e}); sending it as an error reply");
@@ -188,7 +255,7 @@ async fn spawn_fit(
 }
 
 /// Debug-logs the outcome; every response has the error at field 3.
-fn log_outcome(op: Op, key: &str, reply: &[u8]) {
+fn log_outcome(label: &str, key: &str, reply: &[u8]) {
     if !tracing::enabled!(tracing::Level::DEBUG) {
         return;
     }
@@ -196,7 +263,7 @@ fn log_outcome(op: Op, key: &str, reply: &[u8]) {
         Ok(pb::StatusResponse {
             result: Some(pb::status_response::Result::Error(e)),
             ..
-        }) => tracing::debug!(op = op.as_str(), %key, code = e.code, "error: {}", e.message),
-        _ => tracing::debug!(op = op.as_str(), %key, bytes = reply.len(), "ok"),
+        }) => tracing::debug!(op = label, %key, code = e.code, "error: {}", e.message),
+        _ => tracing::debug!(op = label, %key, bytes = reply.len(), "ok"),
     }
 }

@@ -1,26 +1,35 @@
 //! Durable state in `<data-dir>/hotgpd.sqlite3` (SQLite, WAL, `synchronous=FULL`, so a
 //! committed transaction survives a kill -9 or power loss).
 //!
-//! Schema (version 1, `PRAGMA user_version`):
-//! * `models(name PK, state_dim, action_dim, config_json, default_rule, created_unix)`:
-//!   `config_json` is the resolved `ModelConfig`, `default_rule` an encoded `pb::Rule`.
+//! Schema (version 2, `PRAGMA user_version`):
+//! * `models(name PK, state_dim, action_dim, config_json, default_rule, created_unix,
+//!   uid, evicted, last_used_unix)`: `config_json` is the resolved model config (the
+//!   model library's `ModelConfig` plus the server's `max_transitions`), `default_rule`
+//!   an encoded `pb::Rule`; `uid` tells a model from a later one of the same name (every
+//!   write checks it, so a request that raced a delete cannot write into the successor);
+//!   `evicted` counts the rows the FIFO capacity dropped; `last_used_unix` is the last
+//!   request that touched the model, written lazily (with commits and at unload).
 //! * `batches(id PK autoincrement, model, rows, states, actions, next_states, rewards)`: one
 //!   row per acknowledged transitions batch; the arrays are the request's little-endian
 //!   f64 bytes, row-major (`rows × d`, `rows × m`, `rows × d`, `rows`). One blob per array
-//!   keeps a commit to a handful of page writes whatever the batch size.
+//!   keeps a commit to a handful of page writes whatever the batch size. FIFO eviction
+//!   deletes the oldest batches and trims the oldest survivor in the same transaction as
+//!   the insert that overflowed the capacity.
 //! * `snapshots(model PK, version, bytes, written_unix)`: the last fitted model
 //!   (`HotGpModel::to_bytes`); older snapshots are replaced, they are never served again.
+//!
+//! Version 1 databases (no `uid`, `evicted`, `last_used_unix`) are migrated in place at open.
 //!
 //! Blocking: every method does disk I/O; call them from blocking threads, never from the
 //! async runtime.
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use rusqlite::{params, Connection, OptionalExtension};
+use rusqlite::{params, Connection, OptionalExtension, Transaction};
 
-const SCHEMA_VERSION: i64 = 1;
+const SCHEMA_VERSION: i64 = 2;
 pub const DB_FILE: &str = "hotgpd.sqlite3";
 
 /// What defines a model apart from its data and weights.
@@ -32,6 +41,8 @@ pub struct ModelRow {
     pub config_json: String,
     /// Encoded `pb::Rule`.
     pub default_rule: Vec<u8>,
+    /// Tells this model from another one of the same name created after a delete.
+    pub uid: u64,
 }
 
 /// One committed batch, as stored.
@@ -44,23 +55,74 @@ pub struct BatchRow {
     pub rewards: Vec<u8>,
 }
 
-/// A model as found on disk at start.
+/// A model as the index lists it at start: its definition and counters, no data.
 #[derive(Clone, Debug, PartialEq)]
-pub struct StoredModel {
+pub struct IndexEntry {
     pub row: ModelRow,
+    pub created_unix: f64,
+    pub last_used_unix: f64,
+    /// Rows stored now.
+    pub rows: u64,
+    /// Rows dropped by the FIFO capacity so far.
+    pub evicted: u64,
+    /// Bytes of the stored transitions and snapshot.
+    pub bytes: u64,
+    /// Version of the stored snapshot (0: none).
+    pub version: u64,
+}
+
+/// A model's data as loaded on its first request.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StoredData {
     pub batches: Vec<BatchRow>,
     /// `(version, bytes)` of the last snapshot.
     pub snapshot: Option<(u64, Vec<u8>)>,
+    pub evicted: u64,
 }
 
-/// The database. One connection behind a mutex: SQLite serializes writers anyway, and the
-/// mutex is held only for one statement or transaction.
+/// Oldest rows to drop in the transaction of an append: `rows` rows of a model whose
+/// rows are `row_bytes` wide per array (state, action: `d·8`, `m·8`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Eviction {
+    pub rows: usize,
+    pub state_dim: usize,
+    pub action_dim: usize,
+}
+
+/// Where a test may pause a write, just before its commit (see [`Store::set_test_hook`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HookPoint<'a> {
+    CreateModel(&'a str),
+    Batch(&'a str),
+    Snapshot(&'a str),
+    Delete(&'a str),
+}
+
+/// A test hook, called inside a write transaction just before it commits.
+pub type TestHook = Arc<dyn Fn(HookPoint<'_>) + Send + Sync>;
+
+/// Why a write was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// SQLite failed (disk full, I/O error, corruption).
+    #[error(transparent)]
+    Sqlite(#[from] rusqlite::Error),
+    /// The model is gone, or was deleted and created again (different uid).
+    #[error("model {0:?} no longer exists")]
+    Gone(String),
+}
+
+/// The database. One connection for writes behind a mutex (SQLite serializes writers
+/// anyway; the mutex is held only for one statement or transaction) and one for reads
+/// (the index, loading a model), which WAL lets run while a write commits.
 pub struct Store {
     conn: Mutex<Connection>,
+    reader: Mutex<Connection>,
     path: PathBuf,
+    hook: RwLock<Option<TestHook>>,
 }
 
-fn now_unix() -> f64 {
+pub fn now_unix() -> f64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_secs_f64())
@@ -71,12 +133,25 @@ fn to_i64(v: usize) -> i64 {
     i64::try_from(v).unwrap_or(i64::MAX)
 }
 
+/// uids are stored as SQLite's signed 64-bit integers, bit for bit.
+fn uid_to_sql(uid: u64) -> i64 {
+    i64::from_ne_bytes(uid.to_ne_bytes())
+}
+
+fn uid_from_sql(v: i64) -> u64 {
+    u64::from_ne_bytes(v.to_ne_bytes())
+}
+
 fn to_usize(v: i64) -> rusqlite::Result<usize> {
     usize::try_from(v).map_err(|_| rusqlite::Error::IntegralValueOutOfRange(0, v))
 }
 
+fn to_u64(v: i64) -> u64 {
+    u64::try_from(v).unwrap_or(0)
+}
+
 impl Store {
-    /// Opens (creating if needed) the database in `dir`.
+    /// Opens (creating or migrating if needed) the database in `dir`.
     pub fn open(dir: &Path) -> anyhow::Result<Self> {
         std::fs::create_dir_all(dir)?;
         let path = dir.join(DB_FILE);
@@ -122,17 +197,49 @@ impl Store {
                  version INTEGER NOT NULL,
                  bytes BLOB NOT NULL,
                  written_unix REAL NOT NULL);
-             PRAGMA user_version = 1;
              COMMIT;",
         )?;
+        if version < 2 {
+            // Version 1 (or a new file): the lifecycle columns.
+            conn.execute_batch(
+                "BEGIN;
+                 ALTER TABLE models ADD COLUMN uid INTEGER NOT NULL DEFAULT 0;
+                 ALTER TABLE models ADD COLUMN evicted INTEGER NOT NULL DEFAULT 0;
+                 ALTER TABLE models ADD COLUMN last_used_unix REAL NOT NULL DEFAULT 0;
+                 UPDATE models SET last_used_unix = created_unix;
+                 PRAGMA user_version = 2;
+                 COMMIT;",
+            )?;
+        }
+        let reader = Connection::open_with_flags(
+            &path,
+            rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX,
+        )?;
+        reader.busy_timeout(std::time::Duration::from_secs(10))?;
         Ok(Self {
             conn: Mutex::new(conn),
+            reader: Mutex::new(reader),
             path,
+            hook: RwLock::new(None),
         })
     }
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Installs a hook every write calls just before its commit (tests pause writes with
+    /// it to show what other requests can do meanwhile). Not for production use.
+    #[doc(hidden)]
+    pub fn set_test_hook(&self, hook: Option<TestHook>) {
+        *self.hook.write().unwrap_or_else(|p| p.into_inner()) = hook;
+    }
+
+    fn run_hook(&self, at: HookPoint<'_>) {
+        let hook = self.hook.read().unwrap_or_else(|p| p.into_inner()).clone();
+        if let Some(h) = hook {
+            h(at);
+        }
     }
 
     fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
@@ -141,19 +248,37 @@ impl Store {
         self.conn.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    pub fn create_model(&self, row: &ModelRow) -> rusqlite::Result<()> {
-        let conn = self.conn();
-        insert_model(&conn, row)
+    fn reader(&self) -> std::sync::MutexGuard<'_, Connection> {
+        self.reader.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Commits one batch (and, for a model created by it, the model row) in one
+    /// Commits a new model row.
+    pub fn create_model(&self, row: &ModelRow) -> Result<(), StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        insert_model(&tx, row)?;
+        self.run_hook(HookPoint::CreateModel(&row.name));
+        tx.commit()?;
+        Ok(())
+    }
+
+    /// Commits one batch (and, for a model created by it, the model row), the eviction of
+    /// the oldest rows it pushes over the capacity, and the model's last-used time, in one
     /// transaction. Returns after the commit is durable.
-    pub fn append_batch(&self, model: &str, create: Option<&ModelRow>, batch: &BatchRow) -> rusqlite::Result<()> {
+    pub fn append_batch(
+        &self,
+        model: &str,
+        uid: u64,
+        create: Option<&ModelRow>,
+        batch: &BatchRow,
+        evict: Option<Eviction>,
+    ) -> Result<(), StoreError> {
         let mut conn = self.conn();
         let tx = conn.transaction()?;
         if let Some(row) = create {
             insert_model(&tx, row)?;
         }
+        check_uid(&tx, model, uid)?;
         tx.execute(
             "INSERT INTO batches(model, rows, states, actions, next_states, rewards) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
             params![
@@ -165,81 +290,219 @@ impl Store {
                 batch.rewards
             ],
         )?;
-        tx.commit()
+        if let Some(e) = evict {
+            evict_oldest(&tx, model, e)?;
+        }
+        tx.execute(
+            "UPDATE models SET last_used_unix = ?2 WHERE name = ?1",
+            params![model, now_unix()],
+        )?;
+        self.run_hook(HookPoint::Batch(model));
+        tx.commit()?;
+        Ok(())
     }
 
     /// Replaces the model's snapshot.
-    pub fn put_snapshot(&self, model: &str, version: u64, bytes: &[u8]) -> rusqlite::Result<()> {
-        let conn = self.conn();
-        conn.execute(
+    pub fn put_snapshot(&self, model: &str, uid: u64, version: u64, bytes: &[u8]) -> Result<(), StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        check_uid(&tx, model, uid)?;
+        tx.execute(
             "INSERT INTO snapshots(model, version, bytes, written_unix) VALUES (?1, ?2, ?3, ?4)
              ON CONFLICT(model) DO UPDATE SET version = excluded.version, bytes = excluded.bytes,
                  written_unix = excluded.written_unix",
             params![model, i64::try_from(version).unwrap_or(i64::MAX), bytes, now_unix()],
         )?;
+        tx.execute(
+            "UPDATE models SET last_used_unix = ?2 WHERE name = ?1",
+            params![model, now_unix()],
+        )?;
+        self.run_hook(HookPoint::Snapshot(model));
+        tx.commit()?;
         Ok(())
     }
 
-    /// Every model with its batches (in commit order) and last snapshot.
-    pub fn load_all(&self) -> rusqlite::Result<Vec<StoredModel>> {
+    /// Deletes the model, its batches and its snapshot in one transaction; returns the
+    /// number of transition rows removed.
+    pub fn delete_model(&self, model: &str, uid: u64) -> Result<u64, StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        check_uid(&tx, model, uid)?;
+        let rows: i64 = tx.query_row(
+            "SELECT COALESCE(SUM(rows), 0) FROM batches WHERE model = ?1",
+            [model],
+            |r| r.get(0),
+        )?;
+        tx.execute("DELETE FROM batches WHERE model = ?1", [model])?;
+        tx.execute("DELETE FROM snapshots WHERE model = ?1", [model])?;
+        tx.execute("DELETE FROM models WHERE name = ?1", [model])?;
+        self.run_hook(HookPoint::Delete(model));
+        tx.commit()?;
+        Ok(to_u64(rows))
+    }
+
+    /// Records when the model was last used (lazily: at unload).
+    pub fn touch(&self, model: &str, uid: u64, last_used_unix: f64) -> Result<(), StoreError> {
         let conn = self.conn();
-        let rows: Vec<ModelRow> = {
-            let mut stmt = conn
-                .prepare("SELECT name, state_dim, action_dim, config_json, default_rule FROM models ORDER BY name")?;
-            let it = stmt.query_map([], |r| {
-                Ok(ModelRow {
+        conn.execute(
+            "UPDATE models SET last_used_unix = MAX(last_used_unix, ?3) WHERE name = ?1 AND uid = ?2",
+            params![model, uid_to_sql(uid), last_used_unix],
+        )?;
+        Ok(())
+    }
+
+    /// Every model's definition and counters, without reading any data blob (SQLite keeps
+    /// a blob's length in the record header).
+    pub fn index(&self) -> rusqlite::Result<Vec<IndexEntry>> {
+        let conn = self.reader();
+        let mut stmt = conn.prepare(
+            "SELECT m.name, m.state_dim, m.action_dim, m.config_json, m.default_rule, m.uid,
+                    m.created_unix, m.last_used_unix, m.evicted,
+                    COALESCE(b.rows, 0), COALESCE(b.bytes, 0),
+                    COALESCE(s.version, 0), COALESCE(LENGTH(s.bytes), 0)
+             FROM models m
+             LEFT JOIN (SELECT model, SUM(rows) AS rows,
+                               SUM(LENGTH(states) + LENGTH(actions) + LENGTH(next_states)
+                                   + LENGTH(rewards)) AS bytes
+                        FROM batches GROUP BY model) b ON b.model = m.name
+             LEFT JOIN snapshots s ON s.model = m.name
+             ORDER BY m.name",
+        )?;
+        let it = stmt.query_map([], |r| {
+            Ok(IndexEntry {
+                row: ModelRow {
                     name: r.get(0)?,
                     state_dim: to_usize(r.get(1)?)?,
                     action_dim: to_usize(r.get(2)?)?,
                     config_json: r.get(3)?,
                     default_rule: r.get(4)?,
+                    uid: uid_from_sql(r.get(5)?),
+                },
+                created_unix: r.get(6)?,
+                last_used_unix: r.get(7)?,
+                evicted: to_u64(r.get(8)?),
+                rows: to_u64(r.get(9)?),
+                bytes: to_u64(r.get::<_, i64>(10)?) + to_u64(r.get::<_, i64>(12)?),
+                version: to_u64(r.get(11)?),
+            })
+        })?;
+        it.collect()
+    }
+
+    /// The model's batches (in commit order) and last snapshot.
+    pub fn load(&self, model: &str, uid: u64) -> Result<StoredData, StoreError> {
+        let conn = self.reader();
+        // One read transaction: the batches, counters and snapshot of one commit.
+        conn.execute_batch("BEGIN")?;
+        let out = Self::load_in(&conn, model, uid);
+        let _ = conn.execute_batch("COMMIT");
+        out
+    }
+
+    fn load_in(conn: &Connection, model: &str, uid: u64) -> Result<StoredData, StoreError> {
+        let evicted: Option<i64> = conn
+            .query_row(
+                "SELECT evicted FROM models WHERE name = ?1 AND uid = ?2",
+                params![model, uid_to_sql(uid)],
+                |r| r.get(0),
+            )
+            .optional()?;
+        let evicted = evicted.ok_or_else(|| StoreError::Gone(model.to_string()))?;
+        let batches = {
+            let mut stmt = conn.prepare(
+                "SELECT rows, states, actions, next_states, rewards FROM batches WHERE model = ?1 ORDER BY id",
+            )?;
+            let it = stmt.query_map([model], |r| {
+                Ok(BatchRow {
+                    rows: to_usize(r.get(0)?)?,
+                    states: r.get(1)?,
+                    actions: r.get(2)?,
+                    next_states: r.get(3)?,
+                    rewards: r.get(4)?,
                 })
             })?;
-            it.collect::<rusqlite::Result<_>>()?
+            it.collect::<rusqlite::Result<Vec<_>>>()?
         };
-        let mut out = Vec::with_capacity(rows.len());
-        for row in rows {
-            let batches = {
-                let mut stmt = conn.prepare(
-                    "SELECT rows, states, actions, next_states, rewards FROM batches WHERE model = ?1 ORDER BY id",
-                )?;
-                let it = stmt.query_map([&row.name], |r| {
-                    Ok(BatchRow {
-                        rows: to_usize(r.get(0)?)?,
-                        states: r.get(1)?,
-                        actions: r.get(2)?,
-                        next_states: r.get(3)?,
-                        rewards: r.get(4)?,
-                    })
-                })?;
-                it.collect::<rusqlite::Result<Vec<_>>>()?
-            };
-            let snapshot = conn
-                .query_row(
-                    "SELECT version, bytes FROM snapshots WHERE model = ?1",
-                    [&row.name],
-                    |r| Ok((r.get::<_, i64>(0)?, r.get::<_, Vec<u8>>(1)?)),
-                )
-                .optional()?
-                .map(|(v, b)| (u64::try_from(v).unwrap_or(0), b));
-            out.push(StoredModel { row, batches, snapshot });
-        }
-        Ok(out)
+        let snapshot = conn
+            .query_row("SELECT version, bytes FROM snapshots WHERE model = ?1", [model], |r| {
+                Ok((r.get::<_, i64>(0)?, r.get::<_, Vec<u8>>(1)?))
+            })
+            .optional()?
+            .map(|(v, b)| (to_u64(v), b));
+        Ok(StoredData {
+            batches,
+            snapshot,
+            evicted: to_u64(evicted),
+        })
     }
 }
 
 fn insert_model(conn: &Connection, row: &ModelRow) -> rusqlite::Result<()> {
+    let now = now_unix();
     conn.execute(
-        "INSERT INTO models(name, state_dim, action_dim, config_json, default_rule, created_unix)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+        "INSERT INTO models(name, state_dim, action_dim, config_json, default_rule, created_unix, uid,
+                            evicted, last_used_unix)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 0, ?6)",
         params![
             row.name,
             to_i64(row.state_dim),
             to_i64(row.action_dim),
             row.config_json,
             row.default_rule,
-            now_unix()
+            now,
+            uid_to_sql(row.uid),
         ],
+    )?;
+    Ok(())
+}
+
+/// `Gone` unless `model` exists with this `uid`.
+fn check_uid(tx: &Transaction<'_>, model: &str, uid: u64) -> Result<(), StoreError> {
+    let found: Option<i64> = tx
+        .query_row("SELECT uid FROM models WHERE name = ?1", [model], |r| r.get(0))
+        .optional()?;
+    match found {
+        Some(u) if uid_from_sql(u) == uid => Ok(()),
+        _ => Err(StoreError::Gone(model.to_string())),
+    }
+}
+
+/// Drops the oldest `e.rows` rows of `model`: whole batches first, then the front of the
+/// oldest survivor (its blobs cut with `substr`, which counts bytes on a BLOB).
+fn evict_oldest(tx: &Transaction<'_>, model: &str, e: Eviction) -> Result<(), StoreError> {
+    let mut left = e.rows;
+    while left > 0 {
+        let oldest: Option<(i64, i64)> = tx
+            .query_row(
+                "SELECT id, rows FROM batches WHERE model = ?1 ORDER BY id LIMIT 1",
+                [model],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()?;
+        let Some((id, rows)) = oldest else { break };
+        let rows = to_usize(rows)?;
+        if rows <= left {
+            tx.execute("DELETE FROM batches WHERE id = ?1", [id])?;
+            left -= rows;
+        } else {
+            let k = to_i64(left);
+            let (s, a) = (to_i64(e.state_dim * 8), to_i64(e.action_dim * 8));
+            tx.execute(
+                "UPDATE batches SET rows = rows - ?2,
+                     states = substr(states, ?2 * ?3 + 1),
+                     actions = substr(actions, ?2 * ?4 + 1),
+                     next_states = substr(next_states, ?2 * ?3 + 1),
+                     rewards = substr(rewards, ?2 * 8 + 1)
+                 WHERE id = ?1",
+                params![id, k, s, a],
+            )?;
+            left = 0;
+        }
+    }
+    let dropped = to_i64(e.rows - left);
+    tx.execute(
+        "UPDATE models SET evicted = evicted + ?2 WHERE name = ?1",
+        params![model, dropped],
     )?;
     Ok(())
 }
@@ -255,16 +518,24 @@ mod tests {
             action_dim: 1,
             config_json: "{}".into(),
             default_rule: vec![1, 2, 3],
+            uid: 7,
         }
     }
 
-    fn batch(rows: usize, fill: u8) -> BatchRow {
+    /// `rows` rows of a 2 × 1 model whose every f64 of row `i` is `first + i`.
+    fn batch(rows: usize, first: u8) -> BatchRow {
+        let vals = |k: usize| -> Vec<u8> {
+            (0..rows)
+                .flat_map(|i| std::iter::repeat_n(f64::from(first + i as u8), k))
+                .flat_map(f64::to_le_bytes)
+                .collect()
+        };
         BatchRow {
             rows,
-            states: vec![fill; rows * 16],
-            actions: vec![fill; rows * 8],
-            next_states: vec![fill.wrapping_add(1); rows * 16],
-            rewards: vec![fill.wrapping_add(2); rows * 8],
+            states: vals(2),
+            actions: vals(1),
+            next_states: vals(2),
+            rewards: vals(1),
         }
     }
 
@@ -273,21 +544,27 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         {
             let s = Store::open(dir.path()).unwrap();
-            s.append_batch("a", Some(&row("a")), &batch(3, 7)).unwrap();
-            s.append_batch("a", None, &batch(5, 9)).unwrap();
+            s.append_batch("a", 7, Some(&row("a")), &batch(3, 7), None).unwrap();
+            s.append_batch("a", 7, None, &batch(5, 9), None).unwrap();
             s.create_model(&row("b")).unwrap();
-            s.put_snapshot("a", 1, b"first").unwrap();
-            s.put_snapshot("a", 2, b"second").unwrap();
+            s.put_snapshot("a", 7, 1, b"first").unwrap();
+            s.put_snapshot("a", 7, 2, b"second").unwrap();
         }
         let s = Store::open(dir.path()).unwrap();
-        let all = s.load_all().unwrap();
-        assert_eq!(all.len(), 2);
-        assert_eq!(all[0].row, row("a"));
-        assert_eq!(all[0].batches, vec![batch(3, 7), batch(5, 9)]);
-        assert_eq!(all[0].snapshot, Some((2, b"second".to_vec())));
-        assert_eq!(all[1].row, row("b"));
-        assert!(all[1].batches.is_empty());
-        assert_eq!(all[1].snapshot, None);
+        let index = s.index().unwrap();
+        assert_eq!(index.len(), 2);
+        assert_eq!(index[0].row, row("a"));
+        assert_eq!((index[0].rows, index[0].version, index[0].evicted), (8, 2, 0));
+        assert_eq!(index[0].bytes, 8 * 6 * 8 + 6);
+        assert_eq!(index[1].row, row("b"));
+        assert_eq!((index[1].rows, index[1].version, index[1].bytes), (0, 0, 0));
+        let a = s.load("a", 7).unwrap();
+        assert_eq!(a.batches, vec![batch(3, 7), batch(5, 9)]);
+        assert_eq!(a.snapshot, Some((2, b"second".to_vec())));
+        let b = s.load("b", 7).unwrap();
+        assert!(b.batches.is_empty());
+        assert_eq!(b.snapshot, None);
+        assert!(matches!(s.load("a", 8), Err(StoreError::Gone(_))), "wrong uid");
     }
 
     #[test]
@@ -297,23 +574,111 @@ mod tests {
         s.create_model(&row("a")).unwrap();
         // Creating "a" again inside the batch transaction fails on the primary key: the
         // batch must not be stored either.
-        assert!(s.append_batch("a", Some(&row("a")), &batch(2, 1)).is_err());
-        // A batch for a model that does not exist violates the foreign key.
-        assert!(s.append_batch("zz", None, &batch(2, 1)).is_err());
-        assert!(s.load_all().unwrap()[0].batches.is_empty());
+        assert!(s.append_batch("a", 7, Some(&row("a")), &batch(2, 1), None).is_err());
+        // A batch for a model that does not exist, or under another uid, is refused.
+        assert!(matches!(
+            s.append_batch("zz", 7, None, &batch(2, 1), None),
+            Err(StoreError::Gone(_))
+        ));
+        assert!(matches!(
+            s.append_batch("a", 8, None, &batch(2, 1), None),
+            Err(StoreError::Gone(_))
+        ));
+        assert!(matches!(s.put_snapshot("a", 8, 1, b"x"), Err(StoreError::Gone(_))));
+        assert!(s.load("a", 7).unwrap().batches.is_empty());
     }
 
     #[test]
     fn crash_without_close_keeps_commits() {
         let dir = tempfile::tempdir().unwrap();
         let s = Store::open(dir.path()).unwrap();
-        s.append_batch("a", Some(&row("a")), &batch(4, 3)).unwrap();
-        s.put_snapshot("a", 1, b"snap").unwrap();
+        s.append_batch("a", 7, Some(&row("a")), &batch(4, 3), None).unwrap();
+        s.put_snapshot("a", 7, 1, b"snap").unwrap();
         // Leak the connection: no close, no WAL checkpoint, as after a kill -9.
         std::mem::forget(s);
         let s2 = Store::open(dir.path()).unwrap();
-        let all = s2.load_all().unwrap();
-        assert_eq!(all[0].batches, vec![batch(4, 3)]);
-        assert_eq!(all[0].snapshot, Some((1, b"snap".to_vec())));
+        let a = s2.load("a", 7).unwrap();
+        assert_eq!(a.batches, vec![batch(4, 3)]);
+        assert_eq!(a.snapshot, Some((1, b"snap".to_vec())));
+    }
+
+    #[test]
+    fn eviction_drops_whole_batches_then_trims_the_oldest() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Store::open(dir.path()).unwrap();
+        let e = |rows| {
+            Some(Eviction {
+                rows,
+                state_dim: 2,
+                action_dim: 1,
+            })
+        };
+        s.append_batch("a", 7, Some(&row("a")), &batch(3, 0), None).unwrap();
+        s.append_batch("a", 7, None, &batch(3, 10), None).unwrap();
+        // Capacity 5 after a third batch of 3: drop 4 rows = the first batch and one row of
+        // the second.
+        s.append_batch("a", 7, None, &batch(3, 20), e(4)).unwrap();
+        let a = s.load("a", 7).unwrap();
+        assert_eq!(a.evicted, 4);
+        let mut second = batch(3, 10);
+        let cut = batch(2, 11);
+        second.rows = 2;
+        second.states = cut.states;
+        second.actions = cut.actions;
+        second.next_states = cut.next_states;
+        second.rewards = cut.rewards;
+        assert_eq!(a.batches, vec![second, batch(3, 20)]);
+        drop(s);
+        let s = Store::open(dir.path()).unwrap();
+        let index = s.index().unwrap();
+        assert_eq!((index[0].rows, index[0].evicted), (5, 4), "durable across reopen");
+    }
+
+    #[test]
+    fn delete_removes_everything_durably() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let s = Store::open(dir.path()).unwrap();
+            s.append_batch("a", 7, Some(&row("a")), &batch(3, 0), None).unwrap();
+            s.put_snapshot("a", 7, 1, b"snap").unwrap();
+            s.create_model(&row("b")).unwrap();
+            assert!(matches!(s.delete_model("a", 9), Err(StoreError::Gone(_))));
+            assert_eq!(s.delete_model("a", 7).unwrap(), 3);
+            assert!(matches!(s.delete_model("a", 7), Err(StoreError::Gone(_))));
+        }
+        let s = Store::open(dir.path()).unwrap();
+        let names: Vec<String> = s.index().unwrap().into_iter().map(|e| e.row.name).collect();
+        assert_eq!(names, vec!["b".to_string()]);
+        let conn = s.conn();
+        let left: i64 = conn
+            .query_row(
+                "SELECT (SELECT COUNT(*) FROM batches) + (SELECT COUNT(*) FROM snapshots)",
+                [],
+                |r| r.get(0),
+            )
+            .unwrap();
+        assert_eq!(left, 0);
+    }
+
+    #[test]
+    fn a_version_1_database_is_migrated() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let conn = Connection::open(dir.path().join(DB_FILE)).unwrap();
+            conn.execute_batch(
+                "CREATE TABLE models(name TEXT PRIMARY KEY, state_dim INTEGER NOT NULL,
+                     action_dim INTEGER NOT NULL, config_json TEXT NOT NULL,
+                     default_rule BLOB NOT NULL, created_unix REAL NOT NULL);
+                 INSERT INTO models VALUES ('old', 2, 1, '{}', x'', 12.5);
+                 PRAGMA user_version = 1;",
+            )
+            .unwrap();
+        }
+        let s = Store::open(dir.path()).unwrap();
+        let index = s.index().unwrap();
+        assert_eq!(index.len(), 1);
+        assert_eq!((index[0].row.uid, index[0].last_used_unix), (0, 12.5));
+        s.append_batch("old", 0, None, &batch(2, 0), None).unwrap();
+        assert_eq!(s.load("old", 0).unwrap().batches.len(), 1);
     }
 }

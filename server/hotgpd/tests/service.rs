@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use hotgpd::array::{encode, f64s_to_le_bytes};
+use hotgpd::config::Limits;
 use hotgpd::pb::{self, rule::Rule as R, DType, ErrorCode};
 use hotgpd::service::{parse_key, Op, Service};
 use prost::Message;
@@ -61,7 +62,17 @@ fn rollout_req(d: &Data, rule: Option<R>, seed: u64) -> pb::RolloutRequest {
 }
 
 fn open(dir: &std::path::Path, max_batch: usize) -> Arc<Service> {
-    Arc::new(Service::open(dir, max_batch).unwrap())
+    open_with(
+        dir,
+        Limits {
+            max_batch,
+            ..Limits::default()
+        },
+    )
+}
+
+fn open_with(dir: &std::path::Path, limits: Limits) -> Arc<Service> {
+    Arc::new(Service::open(dir, limits).unwrap())
 }
 
 fn create(svc: &Service, name: &str) -> pb::CreateResponse {
@@ -346,9 +357,9 @@ fn storage_failure_acks_nothing() {
         create(&svc, "m").result,
         Some(pb::create_response::Result::Ok(_))
     ));
-    // Remove the model's row behind the server's back: the batch's foreign key fails.
+    // Drop the batches table behind the server's back: the insert fails.
     let conn = rusqlite::Connection::open(svc.store().path()).unwrap();
-    conn.execute("DELETE FROM models WHERE name = 'm'", []).unwrap();
+    conn.execute("DROP TABLE batches", []).unwrap();
     assert_eq!(push_err(&svc, "m", &push_req(&data(20, 1))), Some(ErrorCode::Storage));
     assert_eq!(status(&svc, "m").unwrap().num_transitions, 0);
 }

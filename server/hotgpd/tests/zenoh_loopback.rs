@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use hotgpd::array::encode;
-use hotgpd::config::Settings;
+use hotgpd::config::{Limits, Settings};
 use hotgpd::pb::{self, ErrorCode};
 use hotgpd::service::Service;
 use prost::Message;
@@ -64,13 +64,18 @@ async fn serves_over_loopback_and_shuts_down() {
         data_dir: dir.path().to_path_buf(),
         ..Default::default()
     };
-    let service = Arc::new(Service::open(dir.path(), 1000).unwrap());
+    let limits = Limits {
+        max_batch: 1000,
+        ..Limits::default()
+    };
+    let service = Arc::new(Service::open(dir.path(), limits).unwrap());
     let server_session = zenoh::open(settings.zenoh_config().unwrap()).await.unwrap();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(hotgpd::server::run(
         server_session,
         Arc::clone(&service),
         "hotgp".into(),
+        Duration::from_secs(600),
         async {
             let _ = stop_rx.await;
         },
