@@ -1,10 +1,10 @@
 """Python workers for the HOT-GP model server (hotgpd), reached over Eclipse Zenoh.
 
-``Client`` talks to one named model (push transitions, fit, rollouts, status), numpy in
-and out; ``hotgp.server.Hotgpd`` runs a server as a child process.
+``Client`` talks to one named model (push transitions, fit, rollouts, status, delete),
+numpy in and out; ``list_models`` lists what a server stores; ``hotgp.server.Hotgpd`` runs a server as a child process.
 """
 
-from hotgp.client import Client, FitReport, PushResult, Rollout, Status
+from hotgp.client import Client, FitReport, ModelInfo, PushResult, Rollout, Status, list_models
 from hotgp.errors import HotGpError, NoServerError, ServerReplyError
 from hotgp.model_env import ModelEnv
 from hotgp.rules import RULES, Rule
@@ -15,10 +15,12 @@ __all__ = [
     "FitReport",
     "HotGpError",
     "ModelEnv",
+    "ModelInfo",
     "NoServerError",
     "PushResult",
     "Rollout",
     "Rule",
     "ServerReplyError",
     "Status",
+    "list_models",
 ]

@@ -3,6 +3,8 @@
     hotgp train --task sparse-reacher --method hot-gp --steps 20000 --seed 0
     hotgp compare --task sparse-reacher --methods hot-gp sac --seeds 0 1 2 --steps 5000
     hotgp demo
+    hotgp models list --endpoint tcp/127.0.0.1:7447
+    hotgp models delete NAME [NAME ...]      # or: --older-than 7d
 
 Without ``--endpoint`` (or ``--zenoh-config``) the command starts its own hotgpd on a free
 loopback port with its data directory inside the run directory, and stops it at the end,
@@ -299,6 +301,102 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([smhdw])\s*$")
+DURATION_UNITS = {"s": 1.0, "m": 60.0, "h": 3600.0, "d": 86400.0, "w": 7 * 86400.0}
+
+
+def parse_duration(text: str) -> float:
+    """Seconds in ``30s``, ``15m``, ``12h``, ``7d`` or ``2w``; CliError otherwise."""
+    match = DURATION.match(text)
+    if not match:
+        raise CliError(f"expected a duration like 30s, 15m, 12h, 7d or 2w, got {text!r}")
+    return float(match.group(1)) * DURATION_UNITS[match.group(2)]
+
+
+def _human_bytes(n: int) -> str:
+    size = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if size < 1024 or unit == "GiB":
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024
+    return f"{n} B"
+
+
+def _age(seconds: float) -> str:
+    for unit, size in (("d", 86400), ("h", 3600), ("m", 60)):
+        if seconds >= size:
+            return f"{seconds / size:.1f}{unit}"
+    return f"{seconds:.0f}s"
+
+
+def _models_client(args: argparse.Namespace) -> Any:
+    from hotgp.client import DEFAULT_ENDPOINT, Client
+
+    return Client(
+        "_models",
+        endpoint=args.endpoint or DEFAULT_ENDPOINT,
+        zenoh_config=args.zenoh_config,
+        key_prefix=args.key_prefix,
+        timeout=args.timeout,
+    )
+
+
+def cmd_models_list(args: argparse.Namespace) -> int:
+    with _models_client(args) as client:
+        models = client.list_models()
+    if args.json:
+        print(json.dumps([dataclasses.asdict(m) for m in models], indent=2))
+        return 0
+    now = time.time()
+    print(
+        f"{'model':40s} {'dims':>7s} {'transitions':>11s} {'version':>7s} {'last used':>9s} "
+        f"{'bytes':>10s} loaded"
+    )
+    for m in models:
+        print(
+            f"{m.model:40s} {m.state_dim:>3d}x{m.action_dim:<3d} {m.num_transitions:>11d} "
+            f"{m.version:>7d} {_age(max(0.0, now - m.last_used)):>9s} "
+            f"{_human_bytes(m.bytes):>10s} {'yes' if m.loaded else 'no'}"
+        )
+    print(f"{len(models)} models, {_human_bytes(sum(m.bytes for m in models))}")
+    return 0
+
+
+def cmd_models_delete(args: argparse.Namespace) -> int:
+    if bool(args.names) == (args.older_than is not None):
+        raise CliError("give model names or --older-than, not both (and not neither)")
+    from hotgp.client import Client
+
+    with _models_client(args) as client:
+        if args.older_than is not None:
+            cutoff = time.time() - parse_duration(args.older_than)
+            names = [m.model for m in client.list_models() if m.last_used < cutoff]
+        else:
+            names = list(args.names)
+        failed = 0
+        for name in names:
+            if args.dry_run:
+                print(f"would delete {name}")
+                continue
+            with Client(
+                name,
+                endpoint=client.endpoint,
+                zenoh_config=args.zenoh_config,
+                key_prefix=args.key_prefix,
+                timeout=args.timeout,
+            ) as model:
+                try:
+                    removed = model.delete()
+                except HotGpError as exc:
+                    print(f"hotgp: cannot delete {name}: {exc}", file=sys.stderr)
+                    failed += 1
+                    continue
+            print(f"deleted {name} ({removed} transitions)")
+    if not names:
+        print("no model matched")
+    return 1 if failed else 0
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--endpoint", help="hotgpd's Zenoh locator (default: start one here)")
     p.add_argument("--zenoh-config", help="Zenoh config file for the client (router setups)")
@@ -361,6 +459,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("list", help="tasks, methods and config keys")
     p.set_defaults(func=cmd_list)
+
+    models = sub.add_parser("models", help="list or delete the models a hotgpd stores")
+    msub = models.add_subparsers(dest="models_command", required=True)
+
+    def server_args(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--endpoint", help="hotgpd's Zenoh locator (default tcp/127.0.0.1:7447)")
+        q.add_argument("--zenoh-config", help="Zenoh config file for the client")
+        q.add_argument("--key-prefix", default="hotgp", help="the server's key prefix")
+        q.add_argument("--timeout", type=float, default=30.0, help="seconds per request")
+
+    q = msub.add_parser("list", help="every stored model: dims, transitions, version, last use")
+    server_args(q)
+    q.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    q.set_defaults(func=cmd_models_list)
+    q = msub.add_parser("delete", help="delete models (durably: data and snapshot)")
+    server_args(q)
+    q.add_argument("names", nargs="*", metavar="NAME", help="models to delete")
+    q.add_argument(
+        "--older-than",
+        metavar="AGE",
+        help="delete every model not used for AGE (30s, 15m, 12h, 7d, 2w)",
+    )
+    q.add_argument("--dry-run", action="store_true", help="only print what would be deleted")
+    q.set_defaults(func=cmd_models_delete)
     return parser
 
 

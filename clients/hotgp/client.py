@@ -40,8 +40,13 @@ OPERATIONS: dict[str, type[Message]] = {
     "fit": pb.FitResponse,
     "rollout": pb.RolloutResponse,
     "status": pb.StatusResponse,
+    "delete": pb.DeleteResponse,
 }
 """Each operation (the last key chunk) with the response message it is answered by."""
+
+ZENOH_MAX_MESSAGE_SIZE = 1 << 30
+"""Zenoh's default ``transport/link/rx/max_message_size`` (1 GiB): the receiver drops a
+larger message without an error, so the client refuses to send one."""
 
 FloatArray = NDArray[np.float64]
 R = TypeVar("R", bound=Message)
@@ -62,6 +67,49 @@ class PushResult:
     """This batch created the model (default config, dims from the shapes)."""
     version: int
     """The model version at the time of the ack."""
+    num_evicted: int = 0
+    """Oldest transitions dropped so far by the model's FIFO capacity (``max_transitions``)."""
+    num_received: int = 0
+    """Transitions ever acknowledged for the model (``num_transitions + num_evicted``)."""
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """One stored model, as :func:`list_models` reports it (without loading it)."""
+
+    model: str
+    state_dim: int
+    action_dim: int
+    num_transitions: int
+    version: int
+    """0 before the first fit."""
+    created: float
+    """Seconds since the Unix epoch."""
+    last_used: float
+    """The last request that named the model, in seconds since the Unix epoch."""
+    bytes: int
+    """Bytes of its stored transitions and snapshot."""
+    loaded: bool
+    """In the server's memory now (False: unloaded while idle, loaded on its next request)."""
+    num_evicted: int
+    num_received: int
+
+    @classmethod
+    def from_proto(cls, msg: pb.ModelInfo) -> ModelInfo:
+        """Convert the ``hotgp.v1.ModelInfo`` message."""
+        return cls(
+            model=msg.model,
+            state_dim=msg.state_dim,
+            action_dim=msg.action_dim,
+            num_transitions=msg.num_transitions,
+            version=msg.version,
+            created=msg.created_unix,
+            last_used=msg.last_used_unix,
+            bytes=msg.bytes,
+            loaded=msg.loaded,
+            num_evicted=msg.num_evicted,
+            num_received=msg.num_received,
+        )
 
 
 @dataclass(frozen=True)
@@ -154,6 +202,11 @@ class Status:
     default_rule: Rule | None
     created: bool | None = None
     """Set by :meth:`Client.create` only: False when an identical model already existed."""
+    num_evicted: int = 0
+    """Oldest transitions dropped so far by the FIFO capacity (config ``max_transitions``)."""
+    num_received: int = 0
+    """Transitions ever acknowledged (``num_transitions + num_evicted``): what the server
+    already has of a training loop's data."""
 
     @classmethod
     def from_proto(cls, msg: pb.ModelStatus, created: bool | None = None) -> Status:
@@ -173,6 +226,8 @@ class Status:
             config=config,
             default_rule=Rule.from_proto(msg.default_rule),
             created=created,
+            num_evicted=msg.num_evicted,
+            num_received=msg.num_received,
         )
 
 
@@ -252,7 +307,19 @@ class Client:
         For tests and tools that must send what the typed methods refuse to build.
         Raises NoServerError (no reply) or ServerReplyError (a Zenoh error reply).
         """
-        key = self.key(operation)
+        return self.query_key(self.key(operation), payload, timeout)
+
+    def query_key(self, key: str, payload: bytes, timeout: float | None = None) -> bytes:
+        """Send ``payload`` to the key expression ``key``; return the first reply's bytes.
+
+        ValueError for a payload over Zenoh's message size limit (the transport would drop
+        it without a reply); otherwise as :meth:`query_raw`.
+        """
+        if len(payload) > ZENOH_MAX_MESSAGE_SIZE:
+            raise ValueError(
+                f"the request has {len(payload)} bytes, over Zenoh's message size limit "
+                f"({ZENOH_MAX_MESSAGE_SIZE}); send fewer rows per request"
+            )
         wait = self.timeout if timeout is None else float(timeout)
         started = time.monotonic()
         try:
@@ -413,7 +480,14 @@ class Client:
         ok, version = self.call("transitions", request)
         assert isinstance(ok, pb.TransitionsResult)
         self._dims = (arrays["states"].shape[1], arrays["actions"].shape[1])
-        return PushResult(ok.accepted, ok.num_transitions, ok.created, version)
+        return PushResult(
+            ok.accepted,
+            ok.num_transitions,
+            ok.created,
+            version,
+            num_evicted=ok.num_evicted,
+            num_received=ok.num_received,
+        )
 
     def fit(self, from_scratch: bool = False, timeout: float | None = None) -> FitReport:
         """Refit on every stored transition; returns the report once the new model serves.
@@ -532,6 +606,24 @@ class Client:
         self._dims = (ok.state_dim, ok.action_dim)
         return Status.from_proto(ok)
 
+    def delete(self) -> int:
+        """Delete the model on the server: its transitions, snapshot and definition, durably.
+
+        Returns the number of transitions removed. Raises HotGpError ``UNKNOWN_MODEL``
+        when there is no such model. A later push to the same name creates a new model.
+        """
+        ok, _ = self.call("delete", pb.DeleteRequest())
+        assert isinstance(ok, pb.DeleteResult)
+        self._dims = None
+        return int(ok.num_transitions)
+
+    def list_models(self) -> list[ModelInfo]:
+        """Every model the server stores (see :func:`list_models`), sorted by name."""
+        data = self.query_key(f"{self.key_prefix}/list", pb.ListRequest().SerializeToString())
+        ok, _ = self.parse_response("list", data, pb.ListResponse)
+        assert isinstance(ok, pb.ModelList)
+        return [ModelInfo.from_proto(m) for m in ok.models]
+
     # -- lifetime ---------------------------------------------------------------------------
 
     def close(self) -> None:
@@ -555,4 +647,35 @@ class Client:
         return f"Client(model={self.model!r}, endpoint={self._where!r})"
 
 
-__all__ = ["RULES", "Client", "FitReport", "PushResult", "Rollout", "Status", "client_config"]
+def list_models(
+    *,
+    endpoint: str = DEFAULT_ENDPOINT,
+    zenoh_config: str | Path | None = None,
+    key_prefix: str = "hotgp",
+    timeout: float = 10.0,
+) -> list[ModelInfo]:
+    """Every model a hotgpd server stores: name, dims, transitions, version, last use, bytes.
+
+    Reads the server's index only: no model is loaded (or counted as used) by listing.
+    """
+    with Client(
+        "_list",
+        endpoint=endpoint,
+        zenoh_config=zenoh_config,
+        key_prefix=key_prefix,
+        timeout=timeout,
+    ) as client:
+        return client.list_models()
+
+
+__all__ = [
+    "RULES",
+    "Client",
+    "FitReport",
+    "ModelInfo",
+    "PushResult",
+    "Rollout",
+    "Status",
+    "client_config",
+    "list_models",
+]
