@@ -73,44 +73,50 @@ def test_hot_gp_loop_tiny_budget(tmp_path: Path, hotgpd: Any, private_tmp: Path)
     assert json.loads((run / "config.json").read_text())["train"]["method"] == "hot-gp"
     assert (run / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
-    # One fit after the initial exploration, then one per refit_every real steps.
+    # One fit after the initial exploration, then one per refit_every real steps, but none
+    # at the final step (no update would use its rollouts).
     refits = _rows(run / "refits.csv")
-    versions = [int(r["version"]) for r in refits]
-    assert len(refits) == 1 + cfg.total_steps // cfg.refit_every
+    versions = [int(r["model/version"]) for r in refits]
+    assert len(refits) == cfg.total_steps // cfg.refit_every
     assert versions == sorted(versions) and len(set(versions)) == len(versions)
-    assert result.model_version == versions[-1] == status.version >= 3
+    assert result.model_version == versions[-1] == status.version >= 2
     # Every real transition reached the server.
     assert status.num_transitions == cfg.initial_exploration_steps + cfg.total_steps
     # q_lo follows the schedule, refit by refit.
-    q = [float(r["q_lo"]) for r in refits]
+    q = [float(r["model/q_lo"]) for r in refits]
     assert q[0] == pytest.approx(cfg.q_lo_start)
     assert all(b > a for a, b in itertools.pairwise(q))
     # Each refit's data ends where it was requested; its real reward is the mean over the
     # steps since the previous request (0/1 rewards: a whole number of successes).
-    at = [int(r["requested_at_step"]) for r in refits]
+    at = [int(r["model/requested_at_step"]) for r in refits]
     assert at == [k * cfg.refit_every for k in range(len(refits))]
     windows = [cfg.initial_exploration_steps] + [cfg.refit_every] * (len(refits) - 1)
     for r, n in zip(refits, windows, strict=True):
-        hits = float(r["real_reward_mean"]) * n
+        hits = float(r["model/real_reward_mean"]) * n
         assert 0 <= hits <= n and hits == pytest.approx(round(hits), abs=1e-6), (r, n)
     # The rollouts start from states drawn uniformly from all real data up to the request:
     # their recorded reward is a mean of rollouts_per_refit draws from that buffer.
     seen, total = 0.0, 0
     for r, n in zip(refits, windows, strict=True):
-        seen, total = seen + float(r["real_reward_mean"]) * n, total + n
-        p, got = seen / total, float(r["start_reward_mean"])
+        seen, total = seen + float(r["model/real_reward_mean"]) * n, total + n
+        p, got = seen / total, float(r["model/start_reward_mean"])
         k = cfg.rollouts_per_refit
         assert got * k == pytest.approx(round(got * k), abs=1e-6), r
         assert abs(got - p) <= 5 * np.sqrt(p * (1 - p) / k) + 1e-12, (r, p)
 
     evals = _rows(run / "metrics.csv")
     assert [int(r["step"]) for r in evals] == [0, 100, 200]
-    assert all(np.isfinite(float(r["eval_return"])) for r in evals)
-    assert all(float(r["eval_return_se"]) == 0.0 for r in evals)  # one episode: no spread
-    assert int(evals[-1]["sac_updates"]) > 0
+    assert all(np.isfinite(float(r["eval/return"])) for r in evals)
+    assert all(float(r["eval/return_se"]) == 0.0 for r in evals)  # one episode: no spread
+    assert int(evals[-1]["train/updates"]) > 0
     # Real-data ratio 0: SAC's updates sampled imagined rows only.
     assert result.sac_rows_real == 0
-    assert result.sac_rows_imagined == int(evals[-1]["sac_updates"]) * cfg.sac_batch_size
+    assert result.sac_rows_imagined == int(evals[-1]["train/updates"]) * cfg.sac_batch_size
+    # The run is finished: its summary says so, with the commit; no checkpoint is left.
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["real_steps"] == cfg.total_steps and "commit" in summary
+    assert set(summary["timings_per_step"]) >= {"env", "learner", "fit", "rollout"}
+    assert not (run / "checkpoint").exists()
 
 
 def test_real_data_ratio_mixes_batches(tmp_path: Path, hotgpd: Any) -> None:
@@ -157,6 +163,16 @@ def test_cli_rejects_unknown_config_key() -> None:
     proc = _cli("train", "--task", "reacher", "--method", "sac", "--set", "no_such_key=1")
     assert proc.returncode == 2
     assert "unknown config key" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_set_types_values_by_their_config_field() -> None:
+    from hotgp.cli import CliError, parse_sets
+
+    got = parse_sets(["learner=sbx", "initial_exploration=random", "total_steps=1_000"])
+    assert got == {"learner": "sbx", "initial_exploration": "random", "total_steps": 1000}
+    assert parse_sets(["gp_lr=none", "q_lo_end=0.5"]) == {"gp_lr": None, "q_lo_end": 0.5}
+    with pytest.raises(CliError, match=r"choose one of \['sb3', 'sbx'\]"):
+        parse_sets(["learner=jax"])
 
 
 def test_model_set_builds_nested_json_overrides() -> None:
@@ -220,7 +236,7 @@ def test_hucrl_with_learned_eta(tmp_path: Path, hotgpd: Any) -> None:
         tmp_path, hotgpd, "hucrl", "loop-hucrl-eta", hucrl_mode="eta", total_steps=100
     )
     assert cfg.rule == "hucrl"
-    assert result.model_version == status.version >= 2
+    assert result.model_version == status.version == 1  # no refit at the final step
     # The model saw the real action dims only; SAC trained on imagined rows.
     assert status.action_dim == 2
     assert result.sac_rows_imagined > 0 and result.sac_rows_real == 0
@@ -236,14 +252,15 @@ def test_compare_methods_by_seeds(tmp_path: Path, hotgpd: Any) -> None:
     proc = _cli(*args, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     base = tmp_path / "cmp"
-    summary = json.loads((base / "summary.json").read_text())
-    assert set(summary) == {"mean", "sac"}
+    doc = json.loads((base / "summary.json").read_text())
+    summary = doc["methods"]
+    assert set(summary) == {"mean", "sac"} and doc["unfinished"] == []
     assert all(np.isfinite(s["final_mean"]) and s["final_ci95"] >= 0 for s in summary.values())
     assert (base / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
     for method in ("mean", "sac"):
         for seed in (0, 1):
             assert (base / method / f"seed{seed}" / "metrics.csv").exists()
-    assert "final return" in proc.stdout
+    assert "return at step 100" in proc.stdout and "2 of 2 seeds" in proc.stdout
 
 
 def test_demo_runs_the_main_job_with_its_own_server(tmp_path: Path) -> None:
@@ -266,6 +283,6 @@ def test_demo_runs_the_main_job_with_its_own_server(tmp_path: Path) -> None:
     assert [int(r["step"]) for r in rows] == [0, 100, 200]
     assert (run / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     # The summary line reads the final return against the untrained policy's.
-    first = float(rows[0]["eval_return"])
+    first = float(rows[0]["eval/return"])
     assert f"return {first:.3f} at step 0" in proc.stdout, proc.stdout
     assert (run / "hotgpd-data" / "hotgpd.sqlite3").stat().st_size > 0

@@ -305,7 +305,8 @@ class Client:
         """Send ``payload`` as is to ``operation``; return the first reply's bytes.
 
         For tests and tools that must send what the typed methods refuse to build.
-        Raises NoServerError (no reply) or ServerReplyError (a Zenoh error reply).
+        Raises NoServerError (no reply) or ServerReplyError (a Zenoh error reply, or a second
+        reply: two daemons answering one key, which Zenoh's default consolidation would hide).
         """
         return self.query_key(self.key(operation), payload, timeout)
 
@@ -323,14 +324,18 @@ class Client:
         wait = self.timeout if timeout is None else float(timeout)
         started = time.monotonic()
         try:
-            replies = self._session.get(key, payload=payload, timeout=wait)
+            replies = self._session.get(
+                key, payload=payload, timeout=wait, consolidation=zenoh.ConsolidationMode.NONE
+            )
             reply = replies.recv()
         except zenoh.ZError as exc:
             elapsed = time.monotonic() - started
             why = (
                 f"nothing answered within the {wait:g} s timeout"
                 if elapsed >= 0.95 * wait
-                else f"no queryable answered (the query ended after {elapsed:.3f} s)"
+                else f"no hotgpd owns this key, or access control keeps it from this user: "
+                f"no queryable matched it (the query ended after {elapsed:.3f} s); check which "
+                f"daemon serves model {self.model!r} (--own) and the router's rules"
             )
             raise NoServerError(f"no reply to {key} via {self._where}: {why} [{exc}]") from exc
         if reply.err is not None:
@@ -347,7 +352,65 @@ class Client:
         ok = reply.ok
         if ok is None:
             raise ServerReplyError(f"{key} answered with neither a sample nor an error")
+        # The query ends right after its one reply (the channel closes); anything else that
+        # arrives, but Zenoh's own time-out, is a second answer to one key.
+        try:
+            extra = replies.recv()
+        except zenoh.ZError:
+            extra = None
+        if extra is not None and not (
+            extra.err is not None and extra.err.payload.to_bytes() == b"Timeout"
+        ):
+            raise ServerReplyError(
+                f"{key} got more than one reply: two hotgpd daemons own it (overlapping --own), "
+                f"or something else answers under the prefix"
+            )
         return ok.payload.to_bytes()
+
+    def query_all(self, key: str, payload: bytes, timeout: float | None = None) -> list[bytes]:
+        """Send ``payload`` to ``key``; return every reply's bytes, one per daemon answering.
+
+        For the keys several daemons answer on purpose (``<prefix>/list``: each daemon lists
+        the models it owns). Raises NoServerError when nothing answered, or when the query
+        timed out before every matching daemon replied (a partial answer would look
+        complete); ServerReplyError for a Zenoh error reply.
+        """
+        if len(payload) > ZENOH_MAX_MESSAGE_SIZE:
+            raise ValueError(
+                f"the request has {len(payload)} bytes, over Zenoh's message size limit "
+                f"({ZENOH_MAX_MESSAGE_SIZE})"
+            )
+        wait = self.timeout if timeout is None else float(timeout)
+        out: list[bytes] = []
+        try:
+            replies = self._session.get(
+                key, payload=payload, timeout=wait, consolidation=zenoh.ConsolidationMode.NONE
+            )
+        except zenoh.ZError as exc:
+            raise NoServerError(f"no reply to {key} via {self._where}: [{exc}]") from exc
+        while True:
+            try:
+                reply = replies.recv()
+            except zenoh.ZError:
+                break  # the query is final: every matching queryable has answered
+            if reply.err is not None:
+                raw = reply.err.payload.to_bytes()
+                if raw == b"Timeout":
+                    raise NoServerError(
+                        f"{key} via {self._where}: not every daemon answered within the "
+                        f"{wait:g} s timeout ({len(out)} did)"
+                    )
+                text = raw.decode("utf-8", errors="replace")
+                raise ServerReplyError(f"{key} answered with a Zenoh error reply: {text!r}")
+            if reply.ok is None:
+                raise ServerReplyError(f"{key} answered with neither a sample nor an error")
+            out.append(reply.ok.payload.to_bytes())
+        if not out:
+            raise NoServerError(
+                f"no reply to {key} via {self._where}: no hotgpd serves the prefix "
+                f"{self.key_prefix!r}, or access control keeps it from this user"
+            )
+        return out
 
     def call(
         self, operation: str, request: Message, timeout: float | None = None
@@ -618,11 +681,24 @@ class Client:
         return int(ok.num_transitions)
 
     def list_models(self) -> list[ModelInfo]:
-        """Every model the server stores (see :func:`list_models`), sorted by name."""
-        data = self.query_key(f"{self.key_prefix}/list", pb.ListRequest().SerializeToString())
-        ok, _ = self.parse_response("list", data, pb.ListResponse)
-        assert isinstance(ok, pb.ModelList)
-        return [ModelInfo.from_proto(m) for m in ok.models]
+        """Every model stored under this prefix (see :func:`list_models`), sorted by name.
+
+        Each daemon serving the prefix answers with the models it owns (``--own``); the
+        replies are merged. A name listed by two daemons is a ServerReplyError (their
+        ``--own`` patterns overlap).
+        """
+        key = f"{self.key_prefix}/list"
+        models: dict[str, ModelInfo] = {}
+        for data in self.query_all(key, pb.ListRequest().SerializeToString()):
+            ok, _ = self.parse_response("list", data, pb.ListResponse)
+            assert isinstance(ok, pb.ModelList)
+            for m in ok.models:
+                if m.model in models:
+                    raise ServerReplyError(
+                        f"{key}: model {m.model!r} is listed by two daemons (overlapping --own)"
+                    )
+                models[m.model] = ModelInfo.from_proto(m)
+        return [models[name] for name in sorted(models)]
 
     # -- lifetime ---------------------------------------------------------------------------
 
@@ -654,9 +730,10 @@ def list_models(
     key_prefix: str = "hotgp",
     timeout: float = 10.0,
 ) -> list[ModelInfo]:
-    """Every model a hotgpd server stores: name, dims, transitions, version, last use, bytes.
+    """Every model the hotgpd daemons serving ``key_prefix`` store: name, dims,
+    transitions, version, last use, bytes (each daemon lists the models it owns; merged).
 
-    Reads the server's index only: no model is loaded (or counted as used) by listing.
+    Reads the servers' indexes only: no model is loaded (or counted as used) by listing.
     """
     with Client(
         "_list",

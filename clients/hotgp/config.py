@@ -138,11 +138,9 @@ class MethodSpec:
     rule: str | None
     """Server rule name (``hotgp.proto`` ``Rule`` oneof field), None for model-free."""
     fixed_params: Mapping[str, Any] = field(default_factory=dict)
-    """Rule parameters that define the method (e.g. ``sample_state``)."""
+    """Config values that define the method (e.g. ``sample_state``); overrides win."""
     uses_q_lo: bool = False
     """Whether the rule takes the q_lo/q_hi percentile band (and so the schedule)."""
-    eval_episodes: int = 1
-    """Reference: 1 evaluation episode for MBPO-family runs, 20 for model-free SAC."""
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -177,8 +175,17 @@ METHODS: dict[str, MethodSpec] = {
         # "hucrl" resolves to hucrl_search (the reference's approximation) unless
         # hucrl_mode="eta", which needs the learner to output the hallucination eta.
         MethodSpec(name="hucrl", algorithm="sac", model_kind="gp", rule="hucrl_search"),
-        MethodSpec(name="sac", algorithm="sac", model_kind=None, rule=None, eval_episodes=20),
-        MethodSpec(name="ppo", algorithm="ppo", model_kind=None, rule=None, eval_episodes=20),
+        # Model-free SAC explores with its stochastic policy, as SAC is defined; the
+        # model-based methods keep the reference's mean actions (their exploration is the
+        # model's optimism). The reference's own SAC baseline loop is not described.
+        MethodSpec(
+            name="sac",
+            algorithm="sac",
+            model_kind=None,
+            rule=None,
+            fixed_params={"real_actions": "sample"},
+        ),
+        MethodSpec(name="ppo", algorithm="ppo", model_kind=None, rule=None),
     )
 }
 
@@ -208,7 +215,8 @@ class TrainConfig:
     initial_exploration: Literal["policy", "random"] = "policy"
     """Reference: the untrained policy's stochastic actions, not uniform random ones."""
     real_actions: Literal["mean", "sample"] = "mean"
-    """Reference quirk kept as default: the real env is stepped with SAC's mean action."""
+    """Reference quirk kept for the model-based methods: the real env is stepped with SAC's
+    mean action. Model-free ``sac`` samples (see :data:`METHODS`)."""
 
     # ---- model refits and imagined rollouts -----------------------------------------
     refit_every: int = 250
@@ -277,8 +285,10 @@ class TrainConfig:
     # ---- evaluation -----------------------------------------------------------------
     eval_interval_steps: int | None = None
     """Real steps between deterministic evaluations; None = 20 iterations (reference)."""
-    eval_episodes: int = 1
-    """Set from the method (1 for MBPO-family, 20 for model-free), overridable."""
+    eval_episodes: int = 20
+    """Deterministic episodes per evaluation, from the same fixed start states for every
+    method and seed (``hotgp.train.EVAL_SEED_BASE``). The reference used 1 for its
+    MBPO-family runs and 20 for SAC, which puts methods on different footings."""
 
     @property
     def nominal_refits(self) -> float:
@@ -330,7 +340,6 @@ def resolve(task: str, method: str, **overrides: Any) -> TrainConfig:
     values.update(
         model_kind=spec.model_kind,
         rule=spec.rule,
-        eval_episodes=spec.eval_episodes,
         **{k: v for k, v in spec.fixed_params.items()},
     )
     values.update(_TASK_METHOD_OVERRIDES.get((task, method), {}))

@@ -190,6 +190,8 @@ pub enum Command {
     Serve(Box<ServeArgs>),
     /// Time HotGpModel::rollout in-process on a stored model (the Zenoh overhead baseline).
     InprocBench(BenchArgs),
+    /// Ask a running hotgpd for its health (`@hotgpd/<instance>/health`); exit 0 if it answers.
+    Health(HealthArgs),
 }
 
 #[derive(Clone, Debug, Default, Args)]
@@ -213,6 +215,13 @@ pub struct ServeArgs {
     /// tracing filter, e.g. info or hotgpd=debug,zenoh=warn [default: info]
     #[arg(long)]
     pub log: Option<String>,
+    /// Serve only these models (repeatable): `<prefix>/<name|*|pattern-$*>`, or a bare name or
+    /// pattern under --key-prefix [default: <key-prefix>/*]. See `ownership`.
+    #[arg(long = "own", value_name = "PATTERN")]
+    pub own: Vec<String>,
+    /// This daemon's name in `@hotgpd/<instance>/health` [default: its Zenoh id]
+    #[arg(long)]
+    pub instance: Option<String>,
     /// Seconds without a request after which a model's data and weights leave memory
     /// (loaded back from SQLite on its next request) [default: 600]
     #[arg(long, value_name = "SECONDS")]
@@ -222,6 +231,22 @@ pub struct ServeArgs {
         next_help_heading = "Limits (each also a key of the config file's [limits] table)"
     )]
     pub limits: LimitArgs,
+}
+
+#[derive(Clone, Debug, Args)]
+pub struct HealthArgs {
+    /// The daemon's (or a router's) Zenoh endpoint, reached in client mode
+    #[arg(long, default_value = DEFAULT_LISTEN)]
+    pub connect: String,
+    /// A Zenoh config file instead of --connect (routers, TLS, credentials)
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// The daemon's --instance [default: any daemon that answers]
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// Seconds to wait for the answer
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout: f64,
 }
 
 #[derive(Clone, Debug, Args)]
@@ -258,6 +283,8 @@ pub struct FileConfig {
     pub idle_unload_secs: Option<u64>,
     #[serde(default)]
     pub limits: FileLimits,
+    pub own: Option<Vec<String>>,
+    pub instance: Option<String>,
 }
 
 impl FileConfig {
@@ -277,6 +304,8 @@ pub struct Settings {
     pub log: String,
     pub idle_unload_secs: u64,
     pub limits: Limits,
+    pub own: Vec<String>,
+    pub instance: Option<String>,
 }
 
 impl Default for Settings {
@@ -289,6 +318,8 @@ impl Default for Settings {
             log: DEFAULT_LOG.into(),
             idle_unload_secs: DEFAULT_IDLE_UNLOAD_SECS,
             limits: Limits::default(),
+            own: Vec::new(),
+            instance: None,
         }
     }
 }
@@ -312,6 +343,11 @@ impl Settings {
                 .or(file.idle_unload_secs)
                 .unwrap_or(d.idle_unload_secs),
             limits: Limits::resolve(&args.limits, &file.limits),
+            own: Some(args.own.clone())
+                .filter(|o| !o.is_empty())
+                .or(file.own)
+                .unwrap_or(d.own),
+            instance: args.instance.clone().or(file.instance),
         };
         s.validate()?;
         Ok(s)

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Parser;
 use hotgpd::config::{Cli, Command, ServeArgs, Settings};
+use hotgpd::ownership::{DataDirLock, Ownership};
 use hotgpd::service::Service;
 use tracing_subscriber::EnvFilter;
 
@@ -32,6 +33,7 @@ fn main() -> ExitCode {
         None => serve(&cli.serve),
         Some(Command::Serve(args)) => serve(args.as_ref()),
         Some(Command::InprocBench(args)) => init_logging(&args.log).and_then(|()| hotgpd::bench::run(args)),
+        Some(Command::Health(args)) => init_logging("warn").and_then(|()| hotgpd::health::probe(args)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -48,6 +50,12 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     let zenoh_config = settings.zenoh_config()?;
     let transport_max = hotgpd::config::zenoh_max_message_size(&zenoh_config);
     let limits = settings.limits.clone().within_transport(transport_max);
+    let ownership = Ownership::new(&settings.own, &settings.key_prefix)?;
+    if let Some(instance) = &settings.instance {
+        hotgpd::health::check_instance(instance)?;
+    }
+    // One writer per data dir, held until the process ends (see `ownership`).
+    let _lock = DataDirLock::acquire(&settings.data_dir)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("hotgpd")
@@ -76,10 +84,11 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             idle_unload_secs = settings.idle_unload_secs,
             "hotgpd started"
         );
-        hotgpd::server::run(
+        hotgpd::server::run_owned(
             session,
             Arc::clone(&service),
-            settings.key_prefix.clone(),
+            ownership,
+            settings.instance.clone(),
             std::time::Duration::from_secs(settings.idle_unload_secs),
             shutdown_signal(),
         )

@@ -1,5 +1,6 @@
-//! The Zenoh side: one queryable per operation (`<prefix>/*/<op>`), one task per query,
-//! exactly one reply per query, and a designed shutdown.
+//! The Zenoh side: per owned pattern one queryable per operation (`<pattern>/<op>`) and a
+//! catch-all, per prefix the listing (`<prefix>/list`; see [`crate::ownership`]), one
+//! task per query, exactly one reply per query, and a designed shutdown.
 //!
 //! Threads: the async tasks only move bytes. Decoding, validation, SQLite commits and
 //! rollouts run on tokio's blocking pool (many rollouts in parallel); fits run on their
@@ -30,13 +31,16 @@ use zenoh::query::Query;
 use zenoh::Session;
 
 use crate::error::ServiceError;
+use crate::health;
+use crate::ownership::{Ownership, Queryable};
 use crate::pb;
 use crate::service::{check_request_size, list_key, parse_key, Op, Service};
 
 /// How long in-flight handlers may take to finish after a shutdown signal.
 pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 
-/// Serves until `shutdown` resolves, then shuts down as described in the module docs.
+/// Serves every model under `prefix` until `shutdown` resolves ([`run_owned`] with
+/// [`Ownership::whole_prefix`] and the Zenoh id as instance name).
 pub async fn run(
     session: Session,
     service: Arc<Service>,
@@ -44,42 +48,73 @@ pub async fn run(
     idle_unload: Duration,
     shutdown: impl Future<Output = ()>,
 ) -> anyhow::Result<()> {
+    run_owned(
+        session,
+        service,
+        Ownership::whole_prefix(&prefix),
+        None,
+        idle_unload,
+        shutdown,
+    )
+    .await
+}
+
+/// Serves the models `ownership` names until `shutdown` resolves, then shuts down as
+/// described in the module docs; unloads models idle for `idle_unload`. Refuses to start
+/// when a reachable daemon owns an overlapping pattern (see [`health::refuse_overlap`]).
+pub async fn run_owned(
+    session: Session,
+    service: Arc<Service>,
+    ownership: Ownership,
+    instance: Option<String>,
+    idle_unload: Duration,
+    shutdown: impl Future<Output = ()>,
+) -> anyhow::Result<()> {
     let (stop_tx, stop_rx) = watch::channel(false);
-    // One queryable per operation, the listing's, plus a catch-all `<prefix>/**` that
-    // answers BAD_KEY. Exactly one of them replies to any key: an operation's queryable
-    // only when the key parses, the listing's only for its own key, the catch-all only
-    // when neither (see `handle`).
+    let instance = instance.unwrap_or_else(|| session.zid().to_string());
+    health::refuse_overlap(&session, &ownership, &instance).await?;
+    // Per owned pattern, one queryable per operation plus a catch-all `<pattern>/*` that
+    // answers BAD_KEY; per prefix, the listing `<prefix>/list`. Exactly one of them
+    // replies to any key: an operation's queryable only when the key parses, the
+    // catch-all only when it does not (see `handle`); the listing's key has one chunk
+    // less than any model key, so nothing else matches it.
     let mut queryables = Vec::new();
-    let keys = Op::ALL
-        .into_iter()
-        .map(|op| (Queryable::Model(op), format!("{prefix}/*/{}", op.as_str())))
-        .chain([
-            (Queryable::List, list_key(&prefix)),
-            (Queryable::CatchAll, format!("{prefix}/**")),
-        ]);
-    for (op, key) in keys {
+    for (which, prefix, key) in ownership.queryables() {
         let q = session
             .declare_queryable(key.clone())
             .await
             .map_err(|e| anyhow::anyhow!("declaring queryable {key}: {e}"))?;
         tracing::debug!(%key, "queryable declared");
-        queryables.push((op, q));
+        queryables.push((which, prefix, q));
     }
     tracing::info!(
-        prefix = %prefix,
-        "serving {prefix}/<model>/{{create,transitions,fit,rollout,status,delete}} and {prefix}/list"
+        owns = ?ownership.keys(),
+        %instance,
+        "serving <pattern>/{{create,transitions,fit,rollout,status,delete}} and <prefix>/list"
     );
+    let health = health::serve(
+        &session,
+        Arc::clone(&service),
+        ownership.clone(),
+        instance,
+        stop_rx.clone(),
+    )
+    .await?;
+    for name in service.model_names().into_iter().filter(|m| !ownership.owns_name(m)) {
+        tracing::warn!(model = %name, "in the data dir but not owned (--own): not served");
+    }
+    let ownership = Arc::new(ownership);
 
     let sweeper = tokio::spawn(sweep_idle(Arc::clone(&service), idle_unload));
 
-    // All queries from every queryable, in one stream.
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Queryable, Query)>();
+    // All queries from the queryables, in one stream, each with its pattern's prefix.
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Queryable, String, Query)>();
     let mut receivers = JoinSet::new();
-    for (op, q) in &queryables {
-        let (op, handler, tx) = (*op, q.handler().clone(), tx.clone());
+    for (which, prefix, q) in &queryables {
+        let (which, prefix, handler, tx) = (*which, prefix.clone(), q.handler().clone(), tx.clone());
         receivers.spawn(async move {
             while let Ok(query) = handler.recv_async().await {
-                if tx.send((op, query)).is_err() {
+                if tx.send((which, prefix.clone(), query)).is_err() {
                     break;
                 }
             }
@@ -93,8 +128,8 @@ pub async fn run(
         tokio::select! {
             _ = &mut shutdown => break,
             next = rx.recv() => match next {
-                Some((op, query)) => {
-                    handlers.spawn(handle(Arc::clone(&service), prefix.clone(), op, query, stop_rx.clone()));
+                Some((which, prefix, query)) => {
+                    handlers.spawn(handle(Arc::clone(&service), Arc::clone(&ownership), prefix, which, query, stop_rx.clone()));
                 }
                 None => break,
             },
@@ -106,16 +141,26 @@ pub async fn run(
     tracing::info!(in_flight = handlers.len(), "shutting down");
     receivers.abort_all();
     sweeper.abort();
-    for (which, q) in queryables {
+    for (which, _, q) in queryables {
         if let Err(e) = q.undeclare().await {
             tracing::warn!(queryable = ?which, "undeclaring queryable: {e}");
         }
     }
     // Queries taken but not yet started still get their reply.
-    while let Ok((op, query)) = rx.try_recv() {
-        handlers.spawn(handle(Arc::clone(&service), prefix.clone(), op, query, stop_rx.clone()));
+    while let Ok((which, prefix, query)) = rx.try_recv() {
+        handlers.spawn(handle(
+            Arc::clone(&service),
+            Arc::clone(&ownership),
+            prefix,
+            which,
+            query,
+            stop_rx.clone(),
+        ));
     }
     let _ = stop_tx.send(true);
+    if let Err(e) = health.await {
+        tracing::warn!("the health task failed: {e}");
+    }
     let drained = tokio::time::timeout(SHUTDOWN_GRACE, async { while handlers.join_next().await.is_some() {} }).await;
     if drained.is_err() {
         tracing::warn!(
@@ -130,14 +175,6 @@ pub async fn run(
         .map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
     tracing::info!("zenoh session closed");
     Ok(())
-}
-
-/// Which queryable a query came through.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Queryable {
-    Model(Op),
-    List,
-    CatchAll,
 }
 
 /// Unloads idle models every `idle / 4` (at most every 30 s, at least every second).
@@ -161,18 +198,20 @@ async fn sweep_idle(service: Arc<Service>, idle: Duration) {
 /// just ends this queryable's part in it.
 async fn handle(
     service: Arc<Service>,
+    ownership: Arc<Ownership>,
     prefix: String,
     which: Queryable,
     query: Query,
     mut stop: watch::Receiver<bool>,
 ) {
     let key = query.key_expr().as_str().to_string();
-    let is_list = key == list_key(&prefix);
     let parsed = parse_key(&prefix, &key);
     let (op, model) = match (which, parsed) {
         (Queryable::Model(op), Ok((model, _))) => (Some(op), model.to_string()),
-        (Queryable::List, _) if is_list => (None, String::new()),
-        (Queryable::CatchAll, Err(e)) if !is_list => {
+        (Queryable::List, _) if key == list_key(&prefix) => (None, String::new()),
+        // `<prefix>/<chunk>/list` is the listing of the deeper prefix `<prefix>/<chunk>`:
+        // the daemon serving that prefix answers it, never this catch-all with BAD_KEY.
+        (Queryable::CatchAll, Err(e)) if !key.ends_with("/list") => {
             tracing::debug!(%key, "{e}");
             send(&query, &key, "**", Service::error_reply(None, &e)).await;
             return;
@@ -190,7 +229,11 @@ async fn handle(
     let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
     let Some(op) = op else {
         let svc = Arc::clone(&service);
-        let reply = match tokio::task::spawn_blocking(move || svc.handle_list(&payload)).await {
+        let reply = match tokio::task::spawn_blocking(move || {
+            svc.handle_list(&payload, &|name| ownership.owns_under(&prefix, name))
+        })
+        .await
+        {
             Ok(bytes) => bytes,
             Err(e) => Service::error_reply(None, &ServiceError::internal(format!("handler failed: {e}"))),
         };

@@ -1347,7 +1347,15 @@ impl Service {
         }
     }
 
+    /// Every stored model, sorted by name ([`Service::list_where`] keeping all).
     pub fn list(&self, payload: &[u8]) -> pb::ListResponse {
+        self.list_where(payload, &|_| true)
+    }
+
+    /// The stored models whose names `keep` accepts (a daemon lists only the models it
+    /// owns under the listing's prefix), sorted by name. Reads the index only: no model
+    /// is loaded or counted as used.
+    pub fn list_where(&self, payload: &[u8], keep: &dyn Fn(&str) -> bool) -> pb::ListResponse {
         let result = self
             .check_request(payload)
             .and_then(|()| decode::<pb::ListRequest>(payload, "ListRequest"));
@@ -1363,7 +1371,7 @@ impl Service {
                 // A placeholder of a create still committing is not a model yet.
                 let mut models: Vec<pb::ModelInfo> = slots
                     .iter()
-                    .filter(|s| s.stats.live.load(Ordering::Relaxed))
+                    .filter(|s| s.stats.live.load(Ordering::Relaxed) && keep(&s.meta.name))
                     .map(|s| s.info())
                     .collect();
                 models.sort_by(|a, b| a.model.cmp(&b.model));
@@ -1399,9 +1407,9 @@ impl Service {
         }
     }
 
-    /// The listing, encoded (within the reply limit).
-    pub fn handle_list(&self, payload: &[u8]) -> Vec<u8> {
-        encode_within(None, &self.list(payload), self.limits.max_reply_bytes)
+    /// The listing of the models `keep` accepts, encoded (within the reply limit).
+    pub fn handle_list(&self, payload: &[u8], keep: &dyn Fn(&str) -> bool) -> Vec<u8> {
+        encode_within(None, &self.list_where(payload, keep), self.limits.max_reply_bytes)
     }
 
     /// A fit response, encoded (within the reply limit).

@@ -9,10 +9,10 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::adam::Adam;
 use super::matmul::clear_upper_registers;
 use super::ops::{Linear, Silu, SoftClamp};
 use super::MlpConfig;
+use crate::optim::Adam;
 use crate::ModelError;
 
 /// Most rows per forward pass in [`GaussianMlp::predict`].
@@ -109,20 +109,24 @@ fn layer_shapes(d_in: usize, d_out: usize, cfg: &MlpConfig) -> Vec<(usize, usize
     s
 }
 
-fn check_config(d_in: usize, d_out: usize, cfg: &MlpConfig) -> Result<(), ModelError> {
-    if d_in == 0 || d_out == 0 {
-        return Err(invalid("d_in/d_out", "must be positive"));
+impl MlpConfig {
+    /// Reject settings no network for `d_in` inputs and `d_out` outputs can be built or
+    /// trained with.
+    pub fn validate(&self, d_in: usize, d_out: usize) -> Result<(), ModelError> {
+        if d_in == 0 || d_out == 0 {
+            return Err(invalid("d_in/d_out", "must be positive"));
+        }
+        if self.hidden == 0 || self.layers == 0 || self.batch_size == 0 {
+            return Err(invalid("hidden/layers/batch_size", "must be positive"));
+        }
+        if self.min_logvar.partial_cmp(&self.max_logvar) != Some(std::cmp::Ordering::Less) {
+            return Err(invalid("min_logvar", "must be below max_logvar"));
+        }
+        if !(0.0..=1.0).contains(&self.nll_beta) {
+            return Err(invalid("nll_beta", "must lie in [0, 1]"));
+        }
+        Ok(())
     }
-    if cfg.hidden == 0 || cfg.layers == 0 || cfg.batch_size == 0 {
-        return Err(invalid("hidden/layers/batch_size", "must be positive"));
-    }
-    if cfg.min_logvar.partial_cmp(&cfg.max_logvar) != Some(std::cmp::Ordering::Less) {
-        return Err(invalid("min_logvar", "must be below max_logvar"));
-    }
-    if !(0.0..=1.0).contains(&cfg.nll_beta) {
-        return Err(invalid("nll_beta", "must lie in [0, 1]"));
-    }
-    Ok(())
 }
 
 /// The reference soft clamp: `lv ← max − softplus(max − lv)`, then
@@ -155,7 +159,7 @@ impl GaussianMlp {
     /// A freshly initialized network for `d_in` inputs and `d_out` outputs: weights drawn
     /// from a normal truncated at ±2σ, σ = 1/(2·√fan_in), biases 0, from `seed`.
     pub fn new(d_in: usize, d_out: usize, cfg: &MlpConfig, seed: u64) -> Result<Self, ModelError> {
-        check_config(d_in, d_out, cfg)?;
+        cfg.validate(d_in, d_out)?;
         let shapes = layer_shapes(d_in, d_out, cfg);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut params = Vec::new();
@@ -172,7 +176,7 @@ impl GaussianMlp {
             }
             params.extend(std::iter::repeat_n(0.0, fo));
         }
-        let adam = Adam::new(params.len());
+        let adam = Adam::new(params.len(), cfg.lr);
         Self::assemble(cfg.clone(), d_in, d_out, shapes, params, adam)
     }
 
@@ -340,8 +344,8 @@ impl GaussianMlp {
             d_out: self.d_out,
             shapes: self.shapes.clone(),
             weights: self.params.clone(),
-            adam_m: self.adam.m.clone(),
-            adam_v: self.adam.v.clone(),
+            adam_m: self.adam.moments().0.to_vec(),
+            adam_v: self.adam.moments().1.to_vec(),
             adam_step: self.adam.step,
         }
     }
@@ -349,7 +353,7 @@ impl GaussianMlp {
     /// Rebuilds a network from [`Self::to_params`]; `cfg` must describe the same
     /// architecture (its training settings apply from now on).
     pub fn from_params(p: MlpParams, cfg: &MlpConfig) -> Result<Self, ModelError> {
-        check_config(p.d_in, p.d_out, cfg)?;
+        cfg.validate(p.d_in, p.d_out)?;
         let shapes = layer_shapes(p.d_in, p.d_out, cfg);
         if shapes != p.shapes {
             return Err(ModelError::Snapshot(format!(
@@ -367,11 +371,7 @@ impl GaussianMlp {
                 return Err(ModelError::Snapshot(format!("{what} has {len} values, expected {n}")));
             }
         }
-        let adam = Adam {
-            m: p.adam_m,
-            v: p.adam_v,
-            step: p.adam_step,
-        };
+        let adam = Adam::from_moments(p.adam_m, p.adam_v, p.adam_step, cfg.lr);
         Self::assemble(cfg.clone(), p.d_in, p.d_out, shapes, p.weights, adam)
     }
 }

@@ -36,7 +36,8 @@
 //! [`ModelError::NotPositiveDefinite`](crate::ModelError::NotPositiveDefinite). `Mean`,
 //! `HotGp` without state sampling and `OptimisticIndependent` factor nothing.
 
-mod chol;
+mod check;
+pub mod chol;
 mod hucrl;
 pub mod normal;
 mod rules;
