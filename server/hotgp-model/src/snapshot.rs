@@ -48,6 +48,8 @@ struct Snapshot {
 }
 
 /// The state of a [`Core`], one variant per model kind.
+// One per snapshot while it is encoded or decoded: its size does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Serialize, Deserialize)]
 enum CoreState {
     Gp {

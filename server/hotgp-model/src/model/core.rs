@@ -20,6 +20,8 @@ use crate::normalize::Normalizer;
 use crate::{ModelError, PartialPrediction, Prediction};
 
 /// The model's predictor, one variant per [`ModelKind`].
+// One per model, never in a collection: boxing the larger variant would buy nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub(crate) enum Core {
     /// NN mean + residual GP.
