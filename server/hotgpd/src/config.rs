@@ -417,6 +417,20 @@ mod tests {
     }
 
     #[test]
+    fn the_service_docs_list_every_limit_with_its_default() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/service.md");
+        let text = std::fs::read_to_string(path).unwrap();
+        let bounds = &text[text.find("## Bounds").expect("docs/service.md has a Bounds section")..];
+        for (name, default, _, _) in Limits::TABLE {
+            let flag = name.replace('_', "-");
+            assert!(
+                bounds.contains(&format!("| `{name}` | {default} | `--{flag}` |")),
+                "docs/service.md's Bounds table lists {name} = {default}"
+            );
+        }
+    }
+
+    #[test]
     fn limits_are_capped_by_the_transport() {
         let l = Limits::default().within_transport(1 << 20);
         assert_eq!(l.max_reply_bytes, (1 << 20) - ZENOH_FRAMING_HEADROOM);
