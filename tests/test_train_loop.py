@@ -286,3 +286,26 @@ def test_demo_runs_the_main_job_with_its_own_server(tmp_path: Path) -> None:
     first = float(rows[0]["eval/return"])
     assert f"return {first:.3f} at step 0" in proc.stdout, proc.stdout
     assert (run / "hotgpd-data" / "hotgpd.sqlite3").stat().st_size > 0
+
+
+def test_a_long_runs_data_is_pushed_in_parts_under_the_servers_batch_limit(
+    hotgpd_factory: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Rebuilding a lost server model pushes the whole run at once; hotgpd refuses a
+    batch over ``max_batch`` (default 100 000 rows, a 100k-step run has more), so the loop
+    pushes in parts of ``PUSH_ROWS``."""
+    from hotgp import HotGpError
+    from hotgp import train as train_mod
+    from service_helpers import synthetic
+
+    server = hotgpd_factory(max_batch=100)
+    batch = synthetic(250)
+    with server.client("parts") as client:
+        with pytest.raises(HotGpError) as info:
+            client.push_transitions(*batch)
+        assert info.value.code == "BATCH_TOO_LARGE"
+        monkeypatch.setattr(train_mod, "PUSH_ROWS", 100)
+        train_mod.push_in_parts(client, batch)
+        assert client.status().num_transitions == 250
+        train_mod.push_in_parts(client, tuple(x[:0] for x in batch))  # nothing to push
+        assert client.status().num_transitions == 250

@@ -79,6 +79,11 @@ method and seed is scored on the same fixed set of start states (targets, on Rea
 CHECKPOINT_FORMAT = 1
 """Bumped when the checkpoint's contents change; older checkpoints are refused."""
 
+PUSH_ROWS = 50_000
+"""Most transitions per push: under hotgpd's default ``max_batch`` (100 000 rows) and its
+request-size limit at any MuJoCo task's dims, so rebuilding a lost server model from a
+long run's data goes in several requests instead of one BATCH_TOO_LARGE."""
+
 
 class ModelClient(Protocol):
     """What the loop needs of :class:`hotgp.Client` (a fake can stand in for tests)."""
@@ -94,6 +99,13 @@ class ModelClient(Protocol):
     def fit(self, from_scratch: bool = False, timeout: float | None = None) -> Any: ...
     def rollout(self, states: Array, actions: Array, rule: str | None = None, **kw: Any) -> Any: ...
     def status(self) -> Any: ...
+
+
+def push_in_parts(client: ModelClient, batch: tuple[Array, ...]) -> None:
+    """Push ``batch`` (states, actions, next states, rewards) in parts of ``PUSH_ROWS``."""
+    n = len(batch[0])
+    for start in range(0, n, PUSH_ROWS):
+        client.push_transitions(*(x[start : start + PUSH_ROWS] for x in batch))
 
 
 # ---- run options that are not part of the experiment's config -------------------------
@@ -245,8 +257,7 @@ def model_update(
     states out ``cfg.horizon`` steps with ``job.policy``; ``unscale`` maps its [-1, 1]
     actions to the environment's bounds."""
     t0 = time.perf_counter()
-    if len(job.batch[0]):
-        client.push_transitions(*job.batch)
+    push_in_parts(client, job.batch)
     t1 = time.perf_counter()
     report = job.fit_done if job.fit_done is not None else client.fit()
     t2 = time.perf_counter()
@@ -502,7 +513,7 @@ class Trainer:
         the server keeps every real step the run took)."""
         if self.client is not None and self.server_acked < self.data.n:
             with timed(self.timings, "push"):
-                self.client.push_transitions(*self.data.rows(self.server_acked))
+                push_in_parts(self.client, self.data.rows(self.server_acked))
             self.server_acked = self.data.n
 
     def update(self) -> None:
