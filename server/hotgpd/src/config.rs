@@ -45,7 +45,8 @@ macro_rules! limits {
         #[derive(Clone, Debug, Default, Args)]
         pub struct LimitArgs {
             $(
-                #[arg(long, value_name = $unit, help = concat!($help, " [default: ", stringify!($default), "]"))]
+                // The default as plain digits: what the flag parses (the source's `1_000` does not).
+                #[arg(long, value_name = $unit, help = format!("{} [default: {}]", $help, $default as usize))]
                 pub $name: Option<usize>,
             )*
         }
@@ -174,6 +175,11 @@ impl Limits {
     name = "hotgpd",
     version,
     about = "The HOT-GP model server (Zenoh + SQLite)",
+    after_help = "Bounds: a request past a limit gets a typed error (its code in parentheses) \
+                  and the server keeps serving. Besides the flags above, each model keeps at \
+                  most its config's max_transitions (default 110000) transitions, oldest \
+                  evicted first, and leaves memory after --idle-unload-secs without a \
+                  request. The table of every bound: docs/service.md, \"Bounds\".",
     args_conflicts_with_subcommands = true
 )]
 pub struct Cli {
@@ -428,6 +434,33 @@ mod tests {
                 "docs/service.md's Bounds table lists {name} = {default}"
             );
         }
+    }
+
+    #[test]
+    fn help_lists_every_limit_with_a_default_the_flag_parses() {
+        use clap::CommandFactory;
+        let help = Cli::command().render_help().to_string();
+        for (name, default, _, _) in Limits::TABLE {
+            let flag = format!("--{}", name.replace('_', "-"));
+            let line = help
+                .lines()
+                .find(|l| l.trim_start().starts_with(&format!("{flag} ")))
+                .unwrap_or_else(|| panic!("--help lists {flag}"));
+            // The printed default, given back to the flag, is the default.
+            let shown = line
+                .rsplit_once("[default: ")
+                .and_then(|(_, rest)| rest.strip_suffix(']'))
+                .unwrap_or_else(|| panic!("{line}"));
+            let cli = Cli::try_parse_from(["hotgpd", flag.as_str(), shown])
+                .unwrap_or_else(|e| panic!("{flag} {shown} does not parse: {e}"));
+            let limits = Limits::resolve(&cli.serve.limits, &FileLimits::default());
+            assert_eq!(limits.get(name), Some(*default), "{line}");
+        }
+        let per_model = crate::modelconf::DEFAULT_MAX_TRANSITIONS;
+        assert!(
+            help.contains(&format!("max_transitions (default {per_model})")),
+            "{help}"
+        );
     }
 
     #[test]

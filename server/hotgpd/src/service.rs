@@ -581,13 +581,15 @@ impl Service {
         self.acquire(name).ok().flatten()
     }
 
+    /// The names of the stored models, sorted (not a create still committing).
     pub fn model_names(&self) -> Vec<String> {
         let mut names: Vec<String> = self
             .models
             .read()
             .unwrap_or_else(|p| p.into_inner())
-            .keys()
-            .cloned()
+            .iter()
+            .filter(|(_, slot)| slot.stats.live.load(Ordering::Relaxed))
+            .map(|(name, _)| name.clone())
             .collect();
         names.sort();
         names
