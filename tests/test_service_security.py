@@ -82,6 +82,7 @@ def test_an_authenticated_worker_creates_pushes_fits_and_rolls_out(
         s, a, _, _ = synthetic(5, seed=1)
         assert client.rollout(s, a, "hot_gp", seed=0).version == version
         assert client.status().num_transitions == 300
+        assert [m.model for m in client.list_models()] == ["secured"]
     assert server.health()["models"] == ["secured"]
 
 
@@ -128,8 +129,11 @@ def test_a_viewer_reads_but_may_not_push_or_fit(
             viewer.push_transitions(s, a, s2, r)
         with pytest.raises(NoServerError):
             viewer.fit(timeout=DENIED_TIMEOUT)
-        # The denied batch never reached the daemon.
+        with pytest.raises(NoServerError):
+            viewer.delete()
+        # The denied batch and delete never reached the daemon; the listing is readable.
         assert viewer.status().num_transitions == 300
+        assert "shared" in [m.model for m in viewer.list_models()]
     # The monitor may ask for health and nothing else.
     monitor = dep.path("monitor.json5")
     with (

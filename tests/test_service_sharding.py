@@ -61,6 +61,12 @@ def test_two_daemons_split_the_models(
     assert b.health()["models"] == ["b-1"]
     assert a.health()["owns"] == ["hotgp/a-$*"]
 
+    # The listing: each daemon answers with the models it owns; the client merges them.
+    listing = pb.ListRequest().SerializeToString()
+    assert len(all_replies(dep.worker("1"), "hotgp/list", listing)) == 2
+    with worker(dep, "a-1") as ca:
+        assert {m.model: m.num_transitions for m in ca.list_models()} == {"a-1": 50, "b-1": 30}
+
     # Exactly one reply for an owned key, from its owner.
     replies = all_replies(
         dep.worker("1"), "hotgp/b-1/status", pb.StatusRequest().SerializeToString()
@@ -78,6 +84,12 @@ def test_two_daemons_split_the_models(
         assert "hotgp/c-1/transitions" in str(info.value)
         assert "no hotgpd owns" in str(info.value)
     assert a.health()["models"] == ["a-1"] and b.health()["models"] == ["b-1"]
+
+    # A delete reaches the owner only.
+    with worker(dep, "b-1") as cb:
+        assert cb.delete() == 30
+        assert [m.model for m in cb.list_models()] == ["a-1"]
+    assert b.health()["models"] == [] and a.health()["models"] == ["a-1"]
 
 
 def test_nested_prefixes_do_not_shadow_each_other(
@@ -107,6 +119,14 @@ def test_nested_prefixes_do_not_shadow_each_other(
             else pb.ErrorCode.Name(response.error.code)
         )
         assert got == code, (key, got, response.error.message)
+    # Each prefix's listing has one answer, its own daemon's: `hotgp/b/list` is not a's
+    # model `b` with an unknown operation.
+    listing = pb.ListRequest().SerializeToString()
+    for key, models in [("hotgp/list", []), ("hotgp/b/list", ["m"])]:
+        replies = all_replies(dep.worker("1"), key, listing)
+        assert len(replies) == 1, (key, len(replies))
+        response = pb.ListResponse.FromString(replies[0].ok.payload.to_bytes())
+        assert [m.model for m in response.ok.models] == models, key
 
 
 def test_one_daemon_several_prefixes(
@@ -119,6 +139,11 @@ def test_one_daemon_several_prefixes(
     with worker(dep, "cheetah", timeout=10.0) as wrong_prefix, pytest.raises(NoServerError):
         wrong_prefix.status()
     assert a.health()["models"] == ["cheetah"]
+    # One listing per prefix, each with the models owned under it.
+    with Client("x", zenoh_config=dep.worker("1"), key_prefix="lab") as lab:
+        assert [m.model for m in lab.list_models()] == ["cheetah"]
+    with worker(dep, "a-1") as hot:
+        assert hot.list_models() == []
 
 
 def test_a_second_writer_is_refused_and_a_successor_takes_over(

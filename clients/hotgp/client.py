@@ -56,8 +56,13 @@ OPERATIONS: dict[str, type[_Response]] = {
     "fit": pb.FitResponse,
     "rollout": pb.RolloutResponse,
     "status": pb.StatusResponse,
+    "delete": pb.DeleteResponse,
 }
 """Each operation (the last key chunk) with the response message it is answered by."""
+
+ZENOH_MAX_MESSAGE_SIZE = 1 << 30
+"""Zenoh's default ``transport/link/rx/max_message_size`` (1 GiB): the receiver drops a
+larger message without an error, so the client refuses to send one."""
 
 FloatArray = NDArray[np.float64]
 R = TypeVar("R", bound=_Response)
@@ -78,6 +83,49 @@ class PushResult:
     """This batch created the model (default config, dims from the shapes)."""
     version: int
     """The model version at the time of the ack."""
+    num_evicted: int = 0
+    """Oldest transitions dropped so far by the model's FIFO capacity (``max_transitions``)."""
+    num_received: int = 0
+    """Transitions ever acknowledged for the model (``num_transitions + num_evicted``)."""
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """One stored model, as :func:`list_models` reports it (without loading it)."""
+
+    model: str
+    state_dim: int
+    action_dim: int
+    num_transitions: int
+    version: int
+    """0 before the first fit."""
+    created: float
+    """Seconds since the Unix epoch."""
+    last_used: float
+    """The last request that named the model, in seconds since the Unix epoch."""
+    bytes: int
+    """Bytes of its stored transitions and snapshot."""
+    loaded: bool
+    """In the server's memory now (False: unloaded while idle, loaded on its next request)."""
+    num_evicted: int
+    num_received: int
+
+    @classmethod
+    def from_proto(cls, msg: pb.ModelInfo) -> ModelInfo:
+        """Convert the ``hotgp.v1.ModelInfo`` message."""
+        return cls(
+            model=msg.model,
+            state_dim=msg.state_dim,
+            action_dim=msg.action_dim,
+            num_transitions=msg.num_transitions,
+            version=msg.version,
+            created=msg.created_unix,
+            last_used=msg.last_used_unix,
+            bytes=msg.bytes,
+            loaded=msg.loaded,
+            num_evicted=msg.num_evicted,
+            num_received=msg.num_received,
+        )
 
 
 @dataclass(frozen=True)
@@ -170,6 +218,11 @@ class Status:
     default_rule: Rule | None
     created: bool | None = None
     """Set by :meth:`Client.create` only: False when an identical model already existed."""
+    num_evicted: int = 0
+    """Oldest transitions dropped so far by the FIFO capacity (config ``max_transitions``)."""
+    num_received: int = 0
+    """Transitions ever acknowledged (``num_transitions + num_evicted``): what the server
+    already has of a training loop's data."""
 
     @classmethod
     def from_proto(cls, msg: pb.ModelStatus, created: bool | None = None) -> Status:
@@ -189,6 +242,8 @@ class Status:
             config=config,
             default_rule=Rule.from_proto(msg.default_rule),
             created=created,
+            num_evicted=msg.num_evicted,
+            num_received=msg.num_received,
         )
 
 
@@ -269,7 +324,19 @@ class Client:
         Raises NoServerError (no reply) or ServerReplyError (a Zenoh error reply, or a second
         reply: two daemons answering one key, which Zenoh's default consolidation would hide).
         """
-        key = self.key(operation)
+        return self.query_key(self.key(operation), payload, timeout)
+
+    def query_key(self, key: str, payload: bytes, timeout: float | None = None) -> bytes:
+        """Send ``payload`` to the key expression ``key``; return the first reply's bytes.
+
+        ValueError for a payload over Zenoh's message size limit (the transport would drop
+        it without a reply); otherwise as :meth:`query_raw`.
+        """
+        if len(payload) > ZENOH_MAX_MESSAGE_SIZE:
+            raise ValueError(
+                f"the request has {len(payload)} bytes, over Zenoh's message size limit "
+                f"({ZENOH_MAX_MESSAGE_SIZE}); send fewer rows per request"
+            )
         wait = self.timeout if timeout is None else float(timeout)
         started = time.monotonic()
         try:
@@ -315,6 +382,51 @@ class Client:
                 f"or something else answers under the prefix"
             )
         return ok.payload.to_bytes()
+
+    def query_all(self, key: str, payload: bytes, timeout: float | None = None) -> list[bytes]:
+        """Send ``payload`` to ``key``; return every reply's bytes, one per daemon answering.
+
+        For the keys several daemons answer on purpose (``<prefix>/list``: each daemon lists
+        the models it owns). Raises NoServerError when nothing answered, or when the query
+        timed out before every matching daemon replied (a partial answer would look
+        complete); ServerReplyError for a Zenoh error reply.
+        """
+        if len(payload) > ZENOH_MAX_MESSAGE_SIZE:
+            raise ValueError(
+                f"the request has {len(payload)} bytes, over Zenoh's message size limit "
+                f"({ZENOH_MAX_MESSAGE_SIZE})"
+            )
+        wait = self.timeout if timeout is None else float(timeout)
+        out: list[bytes] = []
+        try:
+            replies = self._session.get(
+                key, payload=payload, timeout=wait, consolidation=zenoh.ConsolidationMode.NONE
+            )
+        except zenoh.ZError as exc:
+            raise NoServerError(f"no reply to {key} via {self._where}: [{exc}]") from exc
+        while True:
+            try:
+                reply = replies.recv()
+            except zenoh.ZError:
+                break  # the query is final: every matching queryable has answered
+            if reply.err is not None:
+                raw = reply.err.payload.to_bytes()
+                if raw == b"Timeout":
+                    raise NoServerError(
+                        f"{key} via {self._where}: not every daemon answered within the "
+                        f"{wait:g} s timeout ({len(out)} did)"
+                    )
+                text = raw.decode("utf-8", errors="replace")
+                raise ServerReplyError(f"{key} answered with a Zenoh error reply: {text!r}")
+            if reply.ok is None:
+                raise ServerReplyError(f"{key} answered with neither a sample nor an error")
+            out.append(reply.ok.payload.to_bytes())
+        if not out:
+            raise NoServerError(
+                f"no reply to {key} via {self._where}: no hotgpd serves the prefix "
+                f"{self.key_prefix!r}, or access control keeps it from this user"
+            )
+        return out
 
     def call(
         self, operation: str, request: Message, timeout: float | None = None
@@ -447,7 +559,14 @@ class Client:
         ok, version = self.call("transitions", request)
         assert isinstance(ok, pb.TransitionsResult)
         self._dims = (arrays["states"].shape[1], arrays["actions"].shape[1])
-        return PushResult(ok.accepted, ok.num_transitions, ok.created, version)
+        return PushResult(
+            ok.accepted,
+            ok.num_transitions,
+            ok.created,
+            version,
+            num_evicted=ok.num_evicted,
+            num_received=ok.num_received,
+        )
 
     def fit(self, from_scratch: bool = False, timeout: float | None = None) -> FitReport:
         """Refit on every stored transition; returns the report once the new model serves.
@@ -566,6 +685,37 @@ class Client:
         self._dims = (ok.state_dim, ok.action_dim)
         return Status.from_proto(ok)
 
+    def delete(self) -> int:
+        """Delete the model on the server: its transitions, snapshot and definition, durably.
+
+        Returns the number of transitions removed. Raises HotGpError ``UNKNOWN_MODEL``
+        when there is no such model. A later push to the same name creates a new model.
+        """
+        ok, _ = self.call("delete", pb.DeleteRequest())
+        assert isinstance(ok, pb.DeleteResult)
+        self._dims = None
+        return int(ok.num_transitions)
+
+    def list_models(self) -> list[ModelInfo]:
+        """Every model stored under this prefix (see :func:`list_models`), sorted by name.
+
+        Each daemon serving the prefix answers with the models it owns (``--own``); the
+        replies are merged. A name listed by two daemons is a ServerReplyError (their
+        ``--own`` patterns overlap).
+        """
+        key = f"{self.key_prefix}/list"
+        models: dict[str, ModelInfo] = {}
+        for data in self.query_all(key, pb.ListRequest().SerializeToString()):
+            ok, _ = self.parse_response("list", data, pb.ListResponse)
+            assert isinstance(ok, pb.ModelList)
+            for m in ok.models:
+                if m.model in models:
+                    raise ServerReplyError(
+                        f"{key}: model {m.model!r} is listed by two daemons (overlapping --own)"
+                    )
+                models[m.model] = ModelInfo.from_proto(m)
+        return [models[name] for name in sorted(models)]
+
     # -- lifetime ---------------------------------------------------------------------------
 
     def close(self) -> None:
@@ -590,4 +740,36 @@ class Client:
         return f"Client(model={self.model!r}, endpoint={self._where!r})"
 
 
-__all__ = ["RULES", "Client", "FitReport", "PushResult", "Rollout", "Status", "client_config"]
+def list_models(
+    *,
+    endpoint: str = DEFAULT_ENDPOINT,
+    zenoh_config: str | Path | None = None,
+    key_prefix: str = "hotgp",
+    timeout: float = 10.0,
+) -> list[ModelInfo]:
+    """Every model the hotgpd daemons serving ``key_prefix`` store: name, dims,
+    transitions, version, last use, bytes (each daemon lists the models it owns; merged).
+
+    Reads the servers' indexes only: no model is loaded (or counted as used) by listing.
+    """
+    with Client(
+        "_list",
+        endpoint=endpoint,
+        zenoh_config=zenoh_config,
+        key_prefix=key_prefix,
+        timeout=timeout,
+    ) as client:
+        return client.list_models()
+
+
+__all__ = [
+    "RULES",
+    "Client",
+    "FitReport",
+    "ModelInfo",
+    "PushResult",
+    "Rollout",
+    "Status",
+    "client_config",
+    "list_models",
+]

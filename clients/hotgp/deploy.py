@@ -12,7 +12,7 @@ all use the same configs, differing only in host names and addresses:
 ``worker-<name>.json5``
     a worker: Zenoh client of the router over TLS, user ``worker-<name>``.
 ``viewer.json5``, ``monitor.json5``
-    read-only roles: a viewer may call ``status`` and ``rollout`` only; the monitor may
+    read-only roles: a viewer may call ``status``, ``rollout`` and the listing only; the monitor may
     only ask ``@hotgpd/*/health`` (container health checks).
 ``ca.pem``, ``router.pem``, ``router-key.pem``, ``users.txt``
     a certificate authority made for this deployment, the router's certificate (its names
@@ -23,9 +23,9 @@ Access control on the router, per authenticated user (Zenoh's ``access_control``
 
 * daemons may declare queryables and reply under the key prefixes and ``@hotgpd/**``,
   and receive queries there; they may ask each other's health (the overlap check);
-* workers may query ``<prefix>/*/{create,transitions,fit,rollout,status}`` and receive the
-  replies, nothing else: a worker that declares a queryable under the prefix to
-  impersonate a daemon is never sent a query;
+* workers may query ``<prefix>/*/{create,transitions,fit,rollout,status,delete}`` and
+  ``<prefix>/list`` and receive the replies, nothing else: a worker that declares a
+  queryable under the prefix to impersonate a daemon is never sent a query;
 * everything else is denied, and a client without credentials, or with a wrong password,
   cannot open a session with the router at all.
 
@@ -52,10 +52,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-OPERATIONS = ("create", "transitions", "fit", "rollout", "status")
+OPERATIONS = ("create", "transitions", "fit", "rollout", "status", "delete")
 """Every model operation (``<prefix>/<model>/<op>``)."""
 VIEWER_OPERATIONS = ("status", "rollout")
 """What the read-only viewer role may call."""
+LISTING = "list"
+"""The model listing, ``<prefix>/list``: workers and viewers may read it."""
 HEALTH_KEYS = "@hotgpd/*/health"
 """The daemons' health queryables (one per --instance)."""
 PORT = 7447
@@ -110,8 +112,9 @@ def access_control(
 ) -> dict[str, Any]:
     """The router's ``access_control`` block (see the module docs)."""
     served = [f"{p}/**" for p in prefixes] + ["@hotgpd/**"]
-    model_ops = [f"{p}/*/{op}" for p in prefixes for op in OPERATIONS]
-    viewer_ops = [f"{p}/*/{op}" for p in prefixes for op in VIEWER_OPERATIONS]
+    listings = [f"{p}/{LISTING}" for p in prefixes]
+    model_ops = [f"{p}/*/{op}" for p in prefixes for op in OPERATIONS] + listings
+    viewer_ops = [f"{p}/*/{op}" for p in prefixes for op in VIEWER_OPERATIONS] + listings
     rules = [
         {
             "id": "servers-declare-and-reply",

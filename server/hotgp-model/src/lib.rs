@@ -45,5 +45,5 @@ mod vexp;
 pub use error::ModelError;
 pub use model::{Dims, FitReport, HotGpModel, ModelConfig, ModelKind, Rollout, RolloutRule};
 pub use normalize::Transitions;
-pub use prediction::Prediction;
+pub use prediction::{PartialPrediction, Prediction};
 pub use sampling::{RewardScale, Rule};

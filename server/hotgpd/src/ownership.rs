@@ -5,7 +5,10 @@
 //! more literal key chunks, the model pattern one chunk that is a model name (`cheetah`),
 //! `*` (every model under the prefix) or a Zenoh sub-chunk wildcard (`cheetah-$*`). For
 //! each pattern the daemon declares the operation queryables `<pattern>/<op>` and one
-//! catch-all `<pattern>/*` that answers BAD_KEY for an unknown operation. Nothing else:
+//! catch-all `<pattern>/*` that answers BAD_KEY for an unknown operation; for each
+//! distinct prefix, the listing `<prefix>/list`, which lists only the models of the
+//! daemon's patterns under that prefix (several daemons sharing a prefix each answer it
+//! with their own models; the client merges the replies). Nothing else:
 //!
 //! * a key no pattern matches never reaches this daemon, so it never answers for, and never
 //!   creates, a model it does not own;
@@ -41,10 +44,21 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use zenoh::key_expr::OwnedKeyExpr;
 
-use crate::service::{valid_model_name, Op};
+use crate::service::{list_key, valid_model_name, Op};
 
 /// The lock file's name inside the data directory.
 pub const LOCK_FILE: &str = "hotgpd.lock";
+
+/// Which queryable a query came through.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Queryable {
+    /// `<pattern>/<op>`.
+    Model(Op),
+    /// `<prefix>/list`, one per distinct prefix.
+    List,
+    /// `<pattern>/*`: BAD_KEY for an unknown operation.
+    CatchAll,
+}
 
 /// One owned pattern, split into its literal prefix and its model chunk.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -162,17 +176,40 @@ impl Ownership {
         self.patterns.iter().map(Pattern::key).collect()
     }
 
-    /// Every queryable to declare: `(operation or None for the catch-all, prefix, key)`.
-    pub fn queryables(&self) -> Vec<(Option<Op>, String, String)> {
+    /// Every queryable to declare: `(which, prefix, key)`.
+    pub fn queryables(&self) -> Vec<(Queryable, String, String)> {
         let mut out = Vec::new();
+        let mut prefixes: Vec<&str> = Vec::new();
         for p in &self.patterns {
             let base = p.key();
             for op in Op::ALL {
-                out.push((Some(op), p.prefix.clone(), format!("{base}/{}", op.as_str())));
+                out.push((
+                    Queryable::Model(op),
+                    p.prefix.clone(),
+                    format!("{base}/{}", op.as_str()),
+                ));
             }
-            out.push((None, p.prefix.clone(), format!("{base}/*")));
+            out.push((Queryable::CatchAll, p.prefix.clone(), format!("{base}/*")));
+            if !prefixes.contains(&p.prefix.as_str()) {
+                prefixes.push(&p.prefix);
+            }
+        }
+        for prefix in prefixes {
+            out.push((Queryable::List, prefix.to_string(), list_key(prefix)));
         }
         out
+    }
+
+    /// Whether model `name` is owned by a pattern under `prefix` (what that prefix's
+    /// listing shows).
+    pub fn owns_under(&self, prefix: &str, name: &str) -> bool {
+        let Ok(key) = OwnedKeyExpr::try_from(format!("m/{name}")) else {
+            return false;
+        };
+        self.patterns
+            .iter()
+            .filter(|p| p.prefix == prefix)
+            .any(|p| OwnedKeyExpr::try_from(format!("m/{}", p.model)).is_ok_and(|pat| pat.includes(&key)))
     }
 
     /// Whether model `name` is owned under some prefix.
@@ -262,13 +299,43 @@ mod tests {
         assert_eq!(o.keys(), vec!["hotgp/*"]);
         assert_eq!(o, Ownership::whole_prefix("hotgp"));
         let q = o.queryables();
-        assert_eq!(q.len(), 6);
+        assert_eq!(q.len(), Op::ALL.len() + 2);
         assert!(q
             .iter()
-            .any(|(op, _, k)| *op == Some(Op::Rollout) && k == "hotgp/*/rollout"));
+            .any(|(w, _, k)| *w == Queryable::Model(Op::Rollout) && k == "hotgp/*/rollout"));
         assert!(q
             .iter()
-            .any(|(op, p, k)| op.is_none() && p == "hotgp" && k == "hotgp/*/*"));
+            .any(|(w, _, k)| *w == Queryable::Model(Op::Delete) && k == "hotgp/*/delete"));
+        assert!(q
+            .iter()
+            .any(|(w, p, k)| *w == Queryable::CatchAll && p == "hotgp" && k == "hotgp/*/*"));
+        assert!(q
+            .iter()
+            .any(|(w, p, k)| *w == Queryable::List && p == "hotgp" && k == "hotgp/list"));
+    }
+
+    #[test]
+    fn one_listing_per_prefix_listing_only_its_patterns() {
+        let o = own(&["cheetah", "reacher-$*", "lab/x/p-$*"]).unwrap();
+        let lists: Vec<(String, String)> = o
+            .queryables()
+            .into_iter()
+            .filter(|(w, _, _)| *w == Queryable::List)
+            .map(|(_, p, k)| (p, k))
+            .collect();
+        assert_eq!(
+            lists,
+            vec![
+                ("hotgp".to_string(), "hotgp/list".to_string()),
+                ("lab/x".to_string(), "lab/x/list".to_string())
+            ]
+        );
+        assert!(o.owns_under("hotgp", "cheetah"));
+        assert!(o.owns_under("hotgp", "reacher-2"));
+        assert!(!o.owns_under("hotgp", "p-1"), "owned, but under lab/x");
+        assert!(o.owns_under("lab/x", "p-1"));
+        assert!(!o.owns_under("hotgp", "pusher"));
+        assert!(!o.owns_under("nowhere", "cheetah"));
     }
 
     #[test]

@@ -1,10 +1,19 @@
-//! The Zenoh side: one queryable per operation (`<prefix>/*/<op>`), one task per query,
-//! exactly one reply per query, and a designed shutdown.
+//! The Zenoh side: per owned pattern one queryable per operation (`<pattern>/<op>`) and a
+//! catch-all, per prefix the listing (`<prefix>/list`; see [`crate::ownership`]), one
+//! task per query, exactly one reply per query, and a designed shutdown.
 //!
 //! Threads: the async tasks only move bytes. Decoding, validation, SQLite commits and
 //! rollouts run on tokio's blocking pool (many rollouts in parallel); fits run on their
 //! own per-model threads ([`Service::fit`]). So the Zenoh runtime is never blocked by model
 //! math or disk.
+//!
+//! Idle models: a sweeper task unloads models that no request used for `idle_unload`
+//! ([`Service::unload_idle`], on a blocking thread) every `idle_unload / 4` (at most 30 s).
+//!
+//! Sizes: a request's payload is measured before it is copied or decoded
+//! (REQUEST_TOO_LARGE), every reply's encoded size before it is encoded (REPLY_TOO_LARGE;
+//! the service caps its reply limit at Zenoh's message size limit, so a reply is never
+//! dropped silently by the transport).
 //!
 //! Shutdown: when `shutdown` resolves, the receive loops stop taking queries, the
 //! queryables are undeclared, requests waiting for a fit are answered with an error,
@@ -23,9 +32,9 @@ use zenoh::Session;
 
 use crate::error::ServiceError;
 use crate::health;
-use crate::ownership::Ownership;
+use crate::ownership::{Ownership, Queryable};
 use crate::pb;
-use crate::service::{parse_key, Op, Service};
+use crate::service::{check_request_size, list_key, parse_key, Op, Service};
 
 /// How long in-flight handlers may take to finish after a shutdown signal.
 pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
@@ -36,40 +45,52 @@ pub async fn run(
     session: Session,
     service: Arc<Service>,
     prefix: String,
+    idle_unload: Duration,
     shutdown: impl Future<Output = ()>,
 ) -> anyhow::Result<()> {
-    run_owned(session, service, Ownership::whole_prefix(&prefix), None, shutdown).await
+    run_owned(
+        session,
+        service,
+        Ownership::whole_prefix(&prefix),
+        None,
+        idle_unload,
+        shutdown,
+    )
+    .await
 }
 
 /// Serves the models `ownership` names until `shutdown` resolves, then shuts down as
-/// described in the module docs. Refuses to start when a reachable daemon owns an
-/// overlapping pattern (see [`health::refuse_overlap`]).
+/// described in the module docs; unloads models idle for `idle_unload`. Refuses to start
+/// when a reachable daemon owns an overlapping pattern (see [`health::refuse_overlap`]).
 pub async fn run_owned(
     session: Session,
     service: Arc<Service>,
     ownership: Ownership,
     instance: Option<String>,
+    idle_unload: Duration,
     shutdown: impl Future<Output = ()>,
 ) -> anyhow::Result<()> {
     let (stop_tx, stop_rx) = watch::channel(false);
     let instance = instance.unwrap_or_else(|| session.zid().to_string());
     health::refuse_overlap(&session, &ownership, &instance).await?;
     // Per owned pattern, one queryable per operation plus a catch-all `<pattern>/*` that
-    // answers BAD_KEY. Exactly one of them replies to any key: an operation's queryable
-    // only when the key parses, the catch-all only when it does not (see `handle`).
+    // answers BAD_KEY; per prefix, the listing `<prefix>/list`. Exactly one of them
+    // replies to any key: an operation's queryable only when the key parses, the
+    // catch-all only when it does not (see `handle`); the listing's key has one chunk
+    // less than any model key, so nothing else matches it.
     let mut queryables = Vec::new();
-    for (op, prefix, key) in ownership.queryables() {
+    for (which, prefix, key) in ownership.queryables() {
         let q = session
             .declare_queryable(key.clone())
             .await
             .map_err(|e| anyhow::anyhow!("declaring queryable {key}: {e}"))?;
         tracing::debug!(%key, "queryable declared");
-        queryables.push((op, prefix, q));
+        queryables.push((which, prefix, q));
     }
     tracing::info!(
         owns = ?ownership.keys(),
         %instance,
-        "serving <pattern>/{{create,transitions,fit,rollout,status}}"
+        "serving <pattern>/{{create,transitions,fit,rollout,status,delete}} and <prefix>/list"
     );
     let health = health::serve(
         &session,
@@ -82,15 +103,18 @@ pub async fn run_owned(
     for name in service.model_names().into_iter().filter(|m| !ownership.owns_name(m)) {
         tracing::warn!(model = %name, "in the data dir but not owned (--own): not served");
     }
+    let ownership = Arc::new(ownership);
+
+    let sweeper = tokio::spawn(sweep_idle(Arc::clone(&service), idle_unload));
 
     // All queries from the queryables, in one stream, each with its pattern's prefix.
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Option<Op>, String, Query)>();
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(Queryable, String, Query)>();
     let mut receivers = JoinSet::new();
-    for (op, prefix, q) in &queryables {
-        let (op, prefix, handler, tx) = (*op, prefix.clone(), q.handler().clone(), tx.clone());
+    for (which, prefix, q) in &queryables {
+        let (which, prefix, handler, tx) = (*which, prefix.clone(), q.handler().clone(), tx.clone());
         receivers.spawn(async move {
             while let Ok(query) = handler.recv_async().await {
-                if tx.send((op, prefix.clone(), query)).is_err() {
+                if tx.send((which, prefix.clone(), query)).is_err() {
                     break;
                 }
             }
@@ -104,8 +128,8 @@ pub async fn run_owned(
         tokio::select! {
             _ = &mut shutdown => break,
             next = rx.recv() => match next {
-                Some((op, prefix, query)) => {
-                    handlers.spawn(handle(Arc::clone(&service), prefix, op, query, stop_rx.clone()));
+                Some((which, prefix, query)) => {
+                    handlers.spawn(handle(Arc::clone(&service), Arc::clone(&ownership), prefix, which, query, stop_rx.clone()));
                 }
                 None => break,
             },
@@ -116,14 +140,22 @@ pub async fn run_owned(
 
     tracing::info!(in_flight = handlers.len(), "shutting down");
     receivers.abort_all();
-    for (op, _, q) in queryables {
+    sweeper.abort();
+    for (which, _, q) in queryables {
         if let Err(e) = q.undeclare().await {
-            tracing::warn!(op = op.map_or("**", Op::as_str), "undeclaring queryable: {e}");
+            tracing::warn!(queryable = ?which, "undeclaring queryable: {e}");
         }
     }
     // Queries taken but not yet started still get their reply.
-    while let Ok((op, prefix, query)) = rx.try_recv() {
-        handlers.spawn(handle(Arc::clone(&service), prefix, op, query, stop_rx.clone()));
+    while let Ok((which, prefix, query)) = rx.try_recv() {
+        handlers.spawn(handle(
+            Arc::clone(&service),
+            Arc::clone(&ownership),
+            prefix,
+            which,
+            query,
+            stop_rx.clone(),
+        ));
     }
     let _ = stop_tx.send(true);
     if let Err(e) = health.await {
@@ -145,23 +177,69 @@ pub async fn run_owned(
     Ok(())
 }
 
-/// Answers one query, exactly once over all queryables: `op` is the queryable's operation,
-/// `None` for the catch-all. Dropping a query without a reply just ends this queryable's
-/// part in it.
-async fn handle(service: Arc<Service>, prefix: String, op: Option<Op>, query: Query, mut stop: watch::Receiver<bool>) {
+/// Unloads idle models every `idle / 4` (at most every 30 s, at least every second).
+async fn sweep_idle(service: Arc<Service>, idle: Duration) {
+    let every = (idle / 4).clamp(Duration::from_secs(1), Duration::from_secs(30));
+    let mut tick = tokio::time::interval(every);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let svc = Arc::clone(&service);
+        let secs = idle.as_secs_f64();
+        match tokio::task::spawn_blocking(move || svc.unload_idle(secs)).await {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(models = n, "unloaded idle models"),
+            Err(e) => tracing::error!("idle sweep failed: {e}"),
+        }
+    }
+}
+
+/// Answers one query, exactly once over all queryables. Dropping a query without a reply
+/// just ends this queryable's part in it.
+async fn handle(
+    service: Arc<Service>,
+    ownership: Arc<Ownership>,
+    prefix: String,
+    which: Queryable,
+    query: Query,
+    mut stop: watch::Receiver<bool>,
+) {
     let key = query.key_expr().as_str().to_string();
     let parsed = parse_key(&prefix, &key);
-    let (op, model) = match (op, parsed) {
-        (Some(op), Ok((model, _))) => (op, model.to_string()),
-        // A bad key is the catch-all's to answer.
-        (Some(_), Err(_)) | (None, Ok(_)) => return,
-        (None, Err(e)) => {
+    let (op, model) = match (which, parsed) {
+        (Queryable::Model(op), Ok((model, _))) => (Some(op), model.to_string()),
+        (Queryable::List, _) if key == list_key(&prefix) => (None, String::new()),
+        // `<prefix>/<chunk>/list` is the listing of the deeper prefix `<prefix>/<chunk>`:
+        // the daemon serving that prefix answers it, never this catch-all with BAD_KEY.
+        (Queryable::CatchAll, Err(e)) if !key.ends_with("/list") => {
             tracing::debug!(%key, "{e}");
-            send(&query, &key, Op::Status, Service::error_reply(None, &e)).await;
+            send(&query, &key, "**", Service::error_reply(None, &e)).await;
             return;
         }
+        // Someone else's to answer.
+        _ => return,
     };
+    let label = op.map_or("list", Op::as_str);
+    // Measured before the payload is copied or decoded.
+    let size = query.payload().map_or(0, |p| p.len());
+    if let Err(e) = check_request_size(size, service.limits()) {
+        send(&query, &key, label, Service::error_reply(op, &e)).await;
+        return;
+    }
     let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let Some(op) = op else {
+        let svc = Arc::clone(&service);
+        let reply = match tokio::task::spawn_blocking(move || {
+            svc.handle_list(&payload, &|name| ownership.owns_under(&prefix, name))
+        })
+        .await
+        {
+            Ok(bytes) => bytes,
+            Err(e) => Service::error_reply(None, &ServiceError::internal(format!("handler failed: {e}"))),
+        };
+        send(&query, &key, label, reply).await;
+        return;
+    };
     let reply = match op {
         // Queueing takes the model registry's lock, which a create may hold across
         // an fsync: do it on a blocking thread, then wait for the fit here.
@@ -170,7 +248,7 @@ async fn handle(service: Arc<Service>, prefix: String, op: Option<Op>, query: Qu
             Ok(rx) => {
                 tokio::select! {
                     r = rx => match r {
-                        Ok(resp) => resp.encode_to_vec(),
+                        Ok(resp) => service.encode_fit(&resp),
                         Err(_) => Service::error_reply(Some(op), &ServiceError::internal("the fit worker went away")),
                     },
                     _ = stop.wait_for(|s| *s) => Service::error_reply(
@@ -188,11 +266,11 @@ async fn handle(service: Arc<Service>, prefix: String, op: Option<Op>, query: Qu
             }
         }
     };
-    send(&query, &key, op, reply).await;
+    send(&query, &key, label, reply).await;
 }
 
-async fn send(query: &Query, key: &str, op: Op, reply: Vec<u8>) {
-    log_outcome(op, key, &reply);
+async fn send(query: &Query, key: &str, label: &str, reply: Vec<u8>) {
+    log_outcome(label, key, &reply);
     if let Err(e) = query.reply(query.key_expr().clone(), reply.clone()).await {
         // A wildcard query key cannot carry a reply sample; an error reply always can.
         tracing::debug!(%key, "reply failed ({e}); sending it as an error reply");
@@ -220,7 +298,7 @@ async fn spawn_fit(
 }
 
 /// Debug-logs the outcome; every response has the error at field 3.
-fn log_outcome(op: Op, key: &str, reply: &[u8]) {
+fn log_outcome(label: &str, key: &str, reply: &[u8]) {
     if !tracing::enabled!(tracing::Level::DEBUG) {
         return;
     }
@@ -228,7 +306,7 @@ fn log_outcome(op: Op, key: &str, reply: &[u8]) {
         Ok(pb::StatusResponse {
             result: Some(pb::status_response::Result::Error(e)),
             ..
-        }) => tracing::debug!(op = op.as_str(), %key, code = e.code, "error: {}", e.message),
-        _ => tracing::debug!(op = op.as_str(), %key, bytes = reply.len(), "ok"),
+        }) => tracing::debug!(op = label, %key, code = e.code, "error: {}", e.message),
+        _ => tracing::debug!(op = label, %key, bytes = reply.len(), "ok"),
     }
 }

@@ -5,7 +5,7 @@
 
 use faer::MatRef;
 
-use crate::{ModelError, Prediction};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 /// Standard deviation given to a constant output's prediction, relative to
 /// `max(1, |value|)`: small enough to be exact for any use, positive so that every
@@ -77,6 +77,30 @@ pub(crate) fn embed(p: Prediction, cols: &[usize], t: usize) -> Prediction {
     out
 }
 
+/// [`embed`] for a partial prediction: `p` covers the outputs `cols`; its reward column
+/// is the reward's only when the reward is among them (it is then the last of `cols`).
+pub(crate) fn embed_partial(p: PartialPrediction, cols: &[usize], t: usize) -> PartialPrediction {
+    if p.t == t {
+        return p;
+    }
+    let g = p.t;
+    let with_cov = p.has_cov();
+    let mut out = PartialPrediction::zeros(p.n, t, with_cov);
+    let reward_in_gp = cols.last() == Some(&(t - 1));
+    for i in 0..p.n {
+        for (a, &ca) in cols.iter().enumerate() {
+            out.mean[i * t + ca] = p.mean[i * g + a];
+            if with_cov {
+                out.var[i * t + ca] = p.var[i * g + a];
+                if reward_in_gp {
+                    out.reward_cov[i * t + ca] = p.reward_cov[i * g + a];
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Overwrites each constant output `j` of `p`: mean = its training value, variance
 /// `(CONSTANT_OUTPUT_REL_STD · max(1, |value|))²`, covariance with every other output 0.
 /// Without this such an output is a z-score of nothing (its normalizer scale is 1): the
@@ -94,6 +118,29 @@ pub(crate) fn pin_constant_outputs(p: &mut Prediction, constant: &[bool], value:
                 c[k * t + j] = 0.0;
             }
             c[j * t + j] = sd * sd;
+        }
+    }
+}
+
+/// [`pin_constant_outputs`] for a partial prediction.
+pub(crate) fn pin_constant_partial(p: &mut PartialPrediction, constant: &[bool], value: &[f64]) {
+    let t = p.t;
+    let r = t - 1;
+    let with_cov = p.has_cov();
+    for (j, _) in constant.iter().enumerate().filter(|(_, c)| **c) {
+        let sd = constant_output_sd(value[j]);
+        for i in 0..p.n {
+            p.mean[i * t + j] = value[j];
+            if !with_cov {
+                continue;
+            }
+            p.var[i * t + j] = sd * sd;
+            if j == r {
+                for k in 0..t {
+                    p.reward_cov[i * t + k] = 0.0;
+                }
+            }
+            p.reward_cov[i * t + j] = if j == r { sd * sd } else { 0.0 };
         }
     }
 }

@@ -10,16 +10,18 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::constant::{embed, gp_columns, gp_columns_to_fit};
+use super::constant::{embed, embed_partial, gp_columns, gp_columns_to_fit};
 use super::scaling::{choose_scaling, column_gains, residual_unit};
-use super::units::{to_raw, Normalizers};
+use super::units::{partial_to_raw, to_raw, Normalizers};
 use super::{Dims, MeanReport, ModelConfig, ModelKind, ResidualSource};
 use crate::lmc::{GpFitReport, GpPredictor, ResidualGp};
 use crate::mean::{GaussianEnsemble, GaussianMlp};
 use crate::normalize::Normalizer;
-use crate::{ModelError, Prediction};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 /// The model's predictor, one variant per [`ModelKind`].
+// One per model, never in a collection: boxing the larger variant would buy nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub(crate) enum Core {
     /// NN mean + residual GP.
@@ -135,6 +137,27 @@ impl Core {
             }
         }
     }
+
+    /// [`Core::predict`] without the full covariance: the means and, with `with_cov`, the
+    /// variances and the covariances with the reward, in `O(T·Q)` per point.
+    pub fn predict_partial(
+        &self,
+        x: MatRef<'_, f64>,
+        norm: &Normalizers,
+        seed: u64,
+        with_cov: bool,
+    ) -> Result<PartialPrediction, ModelError> {
+        let t = norm.target.mean.len();
+        match self {
+            Core::Gp(core) => core.predict_partial(x, norm, with_cov),
+            Core::Ensemble(ens) => {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let mut p = ens.predict_random_elite_partial(x, &mut rng, with_cov)?;
+                partial_to_raw(&mut p, &norm.target, None, &Normalizer::identity(t));
+                Ok(p)
+            }
+        }
+    }
 }
 
 impl GpCore {
@@ -197,11 +220,33 @@ impl GpCore {
         let predictor = self.predictor.as_ref().ok_or(ModelError::NotFitted)?;
         let cols = gp_columns(&norm.constant_outputs, predictor.num_outputs(), t)?;
         let mut p = embed(predictor.predict(x), &cols, t);
+        let (nn, unit) = self.nn_and_unit(x, norm)?;
+        to_raw(&mut p, &norm.target, Some((&nn, &unit)), &norm.residual);
+        Ok(p)
+    }
+
+    /// [`GpCore::predict`] without the full covariance ([`PartialPrediction`]).
+    fn predict_partial(
+        &self,
+        x: MatRef<'_, f64>,
+        norm: &Normalizers,
+        with_cov: bool,
+    ) -> Result<PartialPrediction, ModelError> {
+        let t = norm.target.mean.len();
+        let predictor = self.predictor.as_ref().ok_or(ModelError::NotFitted)?;
+        let cols = gp_columns(&norm.constant_outputs, predictor.num_outputs(), t)?;
+        let mut p = embed_partial(predictor.predict_partial(x, with_cov), &cols, t);
+        let (nn, unit) = self.nn_and_unit(x, norm)?;
+        partial_to_raw(&mut p, &norm.target, Some((&nn, &unit)), &norm.residual);
+        Ok(p)
+    }
+
+    /// The NN mean at `x` and each output's residual unit there (normalized target units).
+    fn nn_and_unit(&self, x: MatRef<'_, f64>, norm: &Normalizers) -> Result<(Mat<f64>, Mat<f64>), ModelError> {
         let (nn, lv) = self.nn.predict(x)?;
         let unit = Mat::<f64>::from_fn(lv.nrows(), lv.ncols(), |i, j| {
             residual_unit(norm.scale_exponents.get(j).copied().unwrap_or(0.0), lv[(i, j)])
         });
-        to_raw(&mut p, &norm.target, Some((&nn, &unit)), &norm.residual);
-        Ok(p)
+        Ok((nn, unit))
     }
 }

@@ -2,12 +2,12 @@
 
 use faer::{Mat, MatRef};
 
-use super::constant::{constant_output_sd, pin_constant_outputs};
+use super::constant::{constant_output_sd, pin_constant_outputs, pin_constant_partial};
 use super::core::Core;
 use super::units::Normalizers;
 use super::HotGpModel;
 use crate::normalize::{check_finite, inputs};
-use crate::{ModelError, Prediction};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 impl HotGpModel {
     pub(crate) fn check_dims(&self, state: usize, action: usize) -> Result<(), ModelError> {
@@ -59,6 +59,26 @@ impl HotGpModel {
         let mut p = self.core.predict(x.as_ref(), norm, seed)?;
         pin_constant_outputs(&mut p, &norm.constant_outputs, &norm.target.mean);
         if matches!(self.core, Core::Gp(_)) && p.mean.iter().chain(&p.cov).any(|v| !v.is_finite()) {
+            return Err(ModelError::NonFinite { what: "prediction" });
+        }
+        Ok(p)
+    }
+
+    /// [`Self::predict`] without the full covariance: the means and, with `with_cov`, the
+    /// variances and the covariances with the reward ([`PartialPrediction`]), computed in
+    /// `O(T·Q)` per point; never an `n × T × T` array. The same values as the
+    /// corresponding entries of `predict` up to round-off.
+    pub fn predict_partial(
+        &self,
+        states: MatRef<'_, f64>,
+        actions: MatRef<'_, f64>,
+        seed: u64,
+        with_cov: bool,
+    ) -> Result<PartialPrediction, ModelError> {
+        let (x, norm) = self.normalized_inputs(states, actions)?;
+        let mut p = self.core.predict_partial(x.as_ref(), norm, seed, with_cov)?;
+        pin_constant_partial(&mut p, &norm.constant_outputs, &norm.target.mean);
+        if p.mean.iter().chain(&p.var).chain(&p.reward_cov).any(|v| !v.is_finite()) {
             return Err(ModelError::NonFinite { what: "prediction" });
         }
         Ok(p)

@@ -6,8 +6,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::HotGpModel;
-use crate::sampling::{draw, hucrl_random_search, Rule};
-use crate::{ModelError, Prediction};
+use crate::sampling::{draw, draw_partial, hucrl_random_search_partial, partial_rule, Rule};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 /// How a rollout turns a prediction into a transition.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -49,24 +49,55 @@ impl HotGpModel {
         return_prediction: bool,
     ) -> Result<Rollout, ModelError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let pred = self.predict(states, actions, seed.wrapping_add(1))?;
-        let mut y = match rule {
-            RolloutRule::Draw(r) => draw(r, &pred, eta, &mut rng)?,
-            RolloutRule::HucrlSearch {
-                beta,
-                num_samples,
-                clip,
-            } => {
-                let d = self.dims.state;
-                let reward_at = |deltas: &[f64]| -> Result<Vec<f64>, ModelError> {
-                    let s2 = Mat::<f64>::from_fn(states.nrows(), d, |i, j| states[(i, j)] + deltas[i * d + j]);
-                    let p = self.predict(s2.as_ref(), actions, seed.wrapping_add(2))?;
-                    Ok((0..p.n).map(|i| p.mean[i * p.t + d]).collect())
+        let d = self.dims.state;
+        // Candidates of the random search are scored by the reward mean alone.
+        let reward_at = |deltas: &[f64]| -> Result<Vec<f64>, ModelError> {
+            let s2 = Mat::<f64>::from_fn(states.nrows(), d, |i, j| states[(i, j)] + deltas[i * d + j]);
+            let p = self.predict_partial(s2.as_ref(), actions, seed.wrapping_add(2), false)?;
+            Ok((0..p.n).map(|i| p.mean[i * p.t + d]).collect())
+        };
+        // Only what the rule reads is computed: the full n × T × T covariance for the
+        // rules with a per-point factorization (and when the caller wants it back), the
+        // variances and reward column for the optimistic rules, the mean for `mean`.
+        let partial = match rule {
+            _ if return_prediction => None,
+            RolloutRule::Draw(r) => partial_rule(r),
+            RolloutRule::HucrlSearch { .. } => Some(true),
+        };
+        let (mut y, pred) = match partial {
+            Some(with_cov) => {
+                let part = self.predict_partial(states, actions, seed.wrapping_add(1), with_cov)?;
+                let y = match rule {
+                    RolloutRule::Draw(r) => draw_partial(r, &part, &mut rng)?,
+                    RolloutRule::HucrlSearch {
+                        beta,
+                        num_samples,
+                        clip,
+                    } => hucrl_random_search_partial(&part, *beta, *num_samples, *clip, reward_at, &mut rng)?,
                 };
-                hucrl_random_search(&pred, *beta, *num_samples, *clip, reward_at, &mut rng)?
+                (y, None)
+            }
+            None => {
+                let pred = self.predict(states, actions, seed.wrapping_add(1))?;
+                let y = match rule {
+                    RolloutRule::Draw(r) => draw(r, &pred, eta, &mut rng)?,
+                    RolloutRule::HucrlSearch {
+                        beta,
+                        num_samples,
+                        clip,
+                    } => hucrl_random_search_partial(
+                        &PartialPrediction::from_full(&pred),
+                        *beta,
+                        *num_samples,
+                        *clip,
+                        reward_at,
+                        &mut rng,
+                    )?,
+                };
+                (y, Some(pred))
             }
         };
-        let (n, t, d) = (states.nrows(), self.dims.output(), self.dims.state);
+        let (n, t) = (states.nrows(), self.dims.output());
         if let Some(norm) = &self.norm {
             // Draws put ~1e-9 of noise on a constant output: make it exact.
             for (j, _) in norm.constant_outputs.iter().enumerate().filter(|(_, c)| **c) {
@@ -80,7 +111,7 @@ impl HotGpModel {
         Ok(Rollout {
             next_states,
             rewards,
-            prediction: return_prediction.then_some(pred),
+            prediction: if return_prediction { pred } else { None },
         })
     }
 }

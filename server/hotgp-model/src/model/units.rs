@@ -10,7 +10,7 @@ use faer::Mat;
 use serde::{Deserialize, Serialize};
 
 use crate::normalize::Normalizer;
-use crate::Prediction;
+use crate::{PartialPrediction, Prediction};
 
 /// The shifts and scales of one fit, and the per-output records that go with them.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -55,6 +55,32 @@ pub(crate) fn to_raw(
         for a in 0..t {
             for b in 0..t {
                 c[a * t + b] *= scale[a] * scale[b];
+            }
+        }
+    }
+}
+
+/// [`to_raw`] for a partial prediction.
+pub(crate) fn partial_to_raw(
+    p: &mut PartialPrediction,
+    target: &Normalizer,
+    nn: Option<(&Mat<f64>, &Mat<f64>)>,
+    residual: &Normalizer,
+) {
+    let t = p.t;
+    let with_cov = p.has_cov();
+    let mut scale = vec![0.0; t];
+    for i in 0..p.n {
+        for j in 0..t {
+            let (m, u) = nn.map_or((0.0, 1.0), |(m, u)| (m[(i, j)], u[(i, j)]));
+            scale[j] = target.std[j] * u * residual.std[j];
+            let v = &mut p.mean[i * t + j];
+            *v = target.mean[j] + target.std[j] * (m + u * residual.mean[j]) + scale[j] * *v;
+        }
+        if with_cov {
+            for j in 0..t {
+                p.var[i * t + j] *= scale[j] * scale[j];
+                p.reward_cov[i * t + j] *= scale[j] * scale[t - 1];
             }
         }
     }

@@ -1,7 +1,7 @@
 //! Input and output checks shared by every rule: shapes, finiteness and variances of a
 //! prediction, finiteness of what a rule draws.
 
-use crate::{ModelError, Prediction};
+use crate::{ModelError, PartialPrediction, Prediction};
 
 /// Shape, finiteness and variance checks shared by all rules.
 pub(crate) fn validate_prediction(pred: &Prediction) -> Result<(), ModelError> {
@@ -47,6 +47,62 @@ pub(crate) fn validate_prediction(pred: &Prediction) -> Result<(), ModelError> {
                     reason: format!("variance of state output {j} at point {i} is {v:e} < 0"),
                 });
             }
+        }
+    }
+    Ok(())
+}
+
+/// The checks of [`validate_prediction`] on a partial prediction.
+pub(crate) fn validate_partial(pred: &PartialPrediction, needs_cov: bool) -> Result<(), ModelError> {
+    let (n, t) = (pred.n, pred.t);
+    if t == 0 {
+        return Err(ModelError::Dimension {
+            what: "prediction outputs",
+            expected: 1,
+            got: 0,
+        });
+    }
+    if pred.mean.len() != n * t {
+        return Err(ModelError::Dimension {
+            what: "prediction mean",
+            expected: n * t,
+            got: pred.mean.len(),
+        });
+    }
+    ensure_finite(&pred.mean, "prediction mean")?;
+    if !needs_cov {
+        return Ok(());
+    }
+    for (what, v) in [
+        ("prediction variances", &pred.var),
+        ("prediction reward covariances", &pred.reward_cov),
+    ] {
+        if v.len() != n * t {
+            return Err(ModelError::Dimension {
+                what,
+                expected: n * t,
+                got: v.len(),
+            });
+        }
+        ensure_finite(v, what)?;
+    }
+    let r = t - 1;
+    for i in 0..n {
+        let srr = pred.var[i * t + r];
+        if srr <= 0.0 {
+            return Err(ModelError::InvalidParameter {
+                name: "prediction covariance",
+                reason: format!("reward variance at point {i} is {srr:e}; it must be > 0"),
+            });
+        }
+        if let Some(j) = (0..r).find(|&j| pred.var[i * t + j] < 0.0) {
+            return Err(ModelError::InvalidParameter {
+                name: "prediction covariance",
+                reason: format!(
+                    "variance of state output {j} at point {i} is {:e} < 0",
+                    pred.var[i * t + j]
+                ),
+            });
         }
     }
     Ok(())
