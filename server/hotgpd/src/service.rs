@@ -356,7 +356,12 @@ impl Model {
     }
 
     fn status(&self) -> pb::ModelStatus {
-        let current = self.current();
+        // Both under the fits lock, which a fit holds to swap its version in and stop
+        // `fitting` (see `Service::fit_model`): never the new version with its fit running.
+        let (current, fitting) = {
+            let fits = lock(&self.fits);
+            (self.current(), fits.is_running())
+        };
         let (rows, evicted) = {
             let data = lock(&self.data);
             (data.rows as u64, data.evicted)
@@ -367,7 +372,7 @@ impl Model {
             action_dim: self.meta.dims.action as u32,
             num_transitions: rows,
             version: current.version(),
-            fitting: self.fitting(),
+            fitting,
             last_fit: current.last_report().map(report::to_pb),
             config_json: self.meta.config_json.clone(),
             default_rule: Some(self.meta.default_rule),
@@ -1097,10 +1102,19 @@ impl Service {
             let started = Instant::now();
             let from_scratch = waiters.iter().any(|w| w.from_scratch);
             let outcome = guarded("fit", || self.fit_once(model, from_scratch));
+            // Swap the new version in and take the next batch (or clear `fitting`) under
+            // one lock, before replying: a status (which reads both under it) never shows
+            // this finished fit running, neither after its reply nor with its new version.
+            let (outcome, next) = {
+                let mut fits = lock(&model.fits);
+                let outcome = outcome.map(|(report, fitted)| {
+                    model.stats.version.store(fitted.version(), Ordering::Relaxed);
+                    model.current.store(Arc::new(fitted));
+                    report
+                });
+                (outcome, fits.next_batch())
+            };
             let version = model.version();
-            // Take the next batch (or clear `fitting`) before replying, so a client that
-            // asks for status right after its reply never sees this finished fit running.
-            let next = lock(&model.fits).next_batch();
             for w in waiters {
                 let result = match &outcome {
                     Ok(r) => {
@@ -1123,8 +1137,9 @@ impl Service {
         }
     }
 
-    /// One fit on all data committed so far: fit a copy, persist it, then swap it in.
-    fn fit_once(&self, model: &Model, from_scratch: bool) -> Result<pb::FitReport, ServiceError> {
+    /// One fit on all data committed so far: fit a copy and persist it; the caller swaps
+    /// it in.
+    fn fit_once(&self, model: &Model, from_scratch: bool) -> Result<(pb::FitReport, HotGpModel), ServiceError> {
         if model.stats.deleted.load(Ordering::Relaxed) {
             return Err(ServiceError::unknown_model(&model.meta.name));
         }
@@ -1143,8 +1158,6 @@ impl Service {
         self.store
             .put_snapshot(&model.meta.name, model.meta.uid, next.version(), &bytes)?;
         model.stats.snapshot_bytes.store(bytes.len() as u64, Ordering::Relaxed);
-        model.stats.version.store(next.version(), Ordering::Relaxed);
-        model.current.store(Arc::new(next));
         tracing::info!(
             model = %model.meta.name,
             version = report.version,
@@ -1152,7 +1165,7 @@ impl Service {
             seconds = report.seconds,
             "fitted"
         );
-        Ok(report::to_pb(&report))
+        Ok((report::to_pb(&report), next))
     }
 
     // ---- rollout ---------------------------------------------------------------------

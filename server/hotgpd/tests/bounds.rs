@@ -159,7 +159,14 @@ fn a_create_does_not_hold_the_registry_across_its_commit() {
     let svc = open(dir.path(), Limits::default());
     fitted(&svc, "a");
     fitted(&svc, "idle");
-    assert_eq!(svc.unload_idle(0.0), 2);
+    // A fit's worker thread lets go of its model just after the fit's reply.
+    let deadline = std::time::Instant::now() + WAIT;
+    let mut unloaded = 0;
+    while unloaded < 2 && std::time::Instant::now() < deadline {
+        unloaded += svc.unload_idle(0.0);
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert_eq!(unloaded, 2);
     let req = rollout_req(8, None, false);
     let (entered, release) = pause_once(&svc, |p| matches!(p, HookPoint::CreateModel("b")));
     let creator = {
