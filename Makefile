@@ -5,7 +5,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-learner bench-router quality clean zenohd docker-deploy docker-lint
+.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-learner bench-router bench-many-models quality clean zenohd docker-deploy docker-lint
 
 $(STAMP): requirements-dev.txt clients/requirements.txt clients/requirements-tasks.txt clients/pyproject.toml
 	python3 -m venv .venv
@@ -91,6 +91,11 @@ bench-router: setup zenohd
 # What the model costs the training loop: HOT-GP vs model-free SAC per real step.
 bench-loop: setup
 	$(PY) bench/loop_overhead.py --out runs/loop_overhead.json
+
+# hotgpd's start time and memory with 200 stored models vs an empty data dir.
+bench-many-models: setup
+	mkdir -p runs
+	HOTGPD=$(CURDIR)/target/release/hotgpd $(PY) bench/many_models.py --out runs/bench_many_models.json
 
 # Model quality on Reacher-v5 and HalfCheetah-v5 vs a skilled GPyTorch user.
 quality: setup
