@@ -309,3 +309,13 @@ def test_a_long_runs_data_is_pushed_in_parts_under_the_servers_batch_limit(
         assert client.status().num_transitions == 250
         train_mod.push_in_parts(client, tuple(x[:0] for x in batch))  # nothing to push
         assert client.status().num_transitions == 250
+
+
+def test_set_seed_wins_and_set_task_is_refused() -> None:
+    # `hotgp demo --set seed=1` once died in a TypeError (seed given twice to resolve).
+    from hotgp.cli import CliError, _config
+
+    assert _config("sparse-reacher", "hot-gp", None, 0, {"seed": 3}).seed == 3
+    assert _config("sparse-reacher", "hot-gp", None, 5, {}).seed == 5
+    with pytest.raises(CliError, match="--task"):
+        _config("sparse-reacher", "hot-gp", None, 0, {"task": "reacher"})

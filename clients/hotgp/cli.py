@@ -141,6 +141,11 @@ def _config(
     if task is None or method is None:
         raise CliError("--task and --method are needed (or --resume RUN_DIR)")
     overrides = dict(sets)
+    for key in ("task", "method"):
+        if key in overrides:
+            raise CliError(f"--set {key}=...: give it as --{key}")
+    # --set seed=N wins over --seed (the demo has only --set).
+    seed = int(overrides.pop("seed", seed))
     if steps is not None:
         overrides["total_steps"] = steps
     try:
