@@ -319,3 +319,26 @@ def test_set_seed_wins_and_set_task_is_refused() -> None:
     assert _config("sparse-reacher", "hot-gp", None, 5, {}).seed == 5
     with pytest.raises(CliError, match="--task"):
         _config("sparse-reacher", "hot-gp", None, 0, {"task": "reacher"})
+
+
+def test_provenance_is_dirty_for_code_edits_only(tmp_path: Path) -> None:
+    from hotgp.runlog import provenance
+
+    def git(*args: str) -> None:
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    files = ["clients/hotgp/train.py", "docs/results.md", "studies/results/a/m.csv", "README.md"]
+    for name in files:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("0\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
+    pkg = tmp_path / "clients" / "hotgp"
+    assert provenance(pkg)["dirty"] is False
+    for name in files[1:]:  # what a study commits while it runs, and the docs
+        (tmp_path / name).write_text("1\n")
+    first = provenance(pkg)
+    assert first["dirty"] is False and len(first["commit"]) == 40
+    (tmp_path / files[0]).write_text("1\n")
+    assert provenance(pkg)["dirty"] is True

@@ -110,6 +110,19 @@ def test_sigkill_then_resume_matches_a_straight_run(
     assert summary["real_steps"] == cfg.total_steps
     assert not (run_dir / "checkpoint").exists()
 
+    # Provenance: the commit and server build of the start and of each resume.
+    doc = json.loads((run_dir / "config.json").read_text())
+    resumes = doc["resumes"]
+    assert len(resumes) == 2 and 100 <= resumes[0]["step"] < resumes[1]["step"] < 400
+    assert all(r["commit"] == doc["provenance"]["commit"] for r in resumes)
+    if cfg.model_kind is not None:
+        version = subprocess.run(
+            [str(hotgpd.binary), "--version"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        build = doc["provenance"]["server_build"]
+        assert version == f"hotgpd {build}" and len(build.split(" ")[1]) >= 40
+        assert [r["server_build"] for r in resumes] == [build, build]
+
     # Finished: --resume does nothing and says so.
     mtime = (run_dir / "summary.json").stat().st_mtime_ns
     again = subprocess.run(args, capture_output=True, text=True, timeout=120, check=False)

@@ -223,6 +223,9 @@ class Status:
     num_received: int = 0
     """Transitions ever acknowledged (``num_transitions + num_evicted``): what the server
     already has of a training loop's data."""
+    server_build: str = ""
+    """The daemon's version and commit (``"0.1.0 <sha>"``; empty from a daemon older than
+    the field)."""
 
     @classmethod
     def from_proto(cls, msg: pb.ModelStatus, created: bool | None = None) -> Status:
@@ -244,6 +247,7 @@ class Status:
             created=created,
             num_evicted=msg.num_evicted,
             num_received=msg.num_received,
+            server_build=msg.server_build,
         )
 
 

@@ -103,12 +103,38 @@ class RunData:
 
     @property
     def commit(self) -> str:
-        """The commit it ran at (``+dirty`` for uncommitted changes), or ``?``."""
-        prov = (self.config or {}).get("provenance", {})
-        commit = prov.get("commit") or (self.summary or {}).get("commit")
-        if not commit:
-            return "?"
-        return str(commit)[:10] + ("+dirty" if prov.get("dirty") else "")
+        """The commit it ran at (``+dirty`` for uncommitted changes), or ``?``; a run
+        resumed at other commits lists each in order (``a→b``)."""
+        config = self.config or {}
+        prov = config.get("provenance", {})
+        first = prov.get("commit") or (self.summary or {}).get("commit")
+        parts = [_short_commit(first, prov.get("dirty"))]
+        for entry in config.get("resumes", []):
+            part = _short_commit(entry.get("commit"), entry.get("dirty"))
+            if part != parts[-1]:
+                parts.append(part)
+        return "→".join(parts)
+
+    @property
+    def server_build(self) -> str:
+        """The hotgpd build(s) it ran against (``?`` where unrecorded)."""
+        config = self.config or {}
+        builds = [config.get("provenance", {}).get("server_build")]
+        builds += [entry.get("server_build") for entry in config.get("resumes", [])]
+        out: list[str] = []
+        for build in builds:
+            text = (
+                str(build).split(" ")[-1][:10] + ("-dirty" if str(build).endswith("-dirty") else "")
+                if build
+                else "?"
+            )
+            if not out or out[-1] != text:
+                out.append(text)
+        return "→".join(out)
+
+
+def _short_commit(commit: Any, dirty: Any) -> str:
+    return str(commit)[:10] + ("+dirty" if dirty else "") if commit else "?"
 
 
 # ---- reading runs ----------------------------------------------------------------------
@@ -588,8 +614,17 @@ def runtime_table(grouped: Mapping[str, Mapping[str, Sequence[RunData]]]) -> Tab
 def runs_table(runs: Sequence[RunData], root: Path) -> Table:
     """Every run: its state, how far it got, where its files are, the commit it ran at."""
     table = Table(
-        header=["task", "method", "seed", "state", "last step", "commit", "files"],
-        csv_header=["task", "method", "seed", "state", "last_step", "commit", "files"],
+        header=["task", "method", "seed", "state", "last step", "commit", "server", "files"],
+        csv_header=[
+            "task",
+            "method",
+            "seed",
+            "state",
+            "last_step",
+            "commit",
+            "server_build",
+            "files",
+        ],
     )
     for r in runs:
         where = ""
@@ -599,8 +634,9 @@ def runs_table(runs: Sequence[RunData], root: Path) -> Table:
             except ValueError:
                 where = str(r.source)
         last = "" if r.last_step is None else str(r.last_step)
-        table.rows.append([r.task, r.label, str(r.seed), r.state, last, r.commit, where])
-        table.csv_rows.append([r.task, r.label, r.seed, r.state, last, r.commit, where])
+        server = r.server_build
+        table.rows.append([r.task, r.label, str(r.seed), r.state, last, r.commit, server, where])
+        table.csv_rows.append([r.task, r.label, r.seed, r.state, last, r.commit, server, where])
     return table
 
 
@@ -620,9 +656,11 @@ def write_report(study: Study, places: Places) -> str:
         s: sum(r.state == s for r in runs) for s in ("finished", "partial", "failed", "not started")
     }
     commits: dict[str, int] = {}
+    builds: dict[str, int] = {}
     for r in runs:
         if r.state != "not started":
             commits[r.commit] = commits.get(r.commit, 0) + 1
+            builds[r.server_build] = builds.get(r.server_build, 0) + 1
     try:
         spec = study.path.resolve().relative_to(root)
     except ValueError:
@@ -635,7 +673,10 @@ def write_report(study: Study, places: Places) -> str:
         f"Spec: `{spec}`. Regenerate: `hotgp study {spec} --report`.",
         "",
         f"Runs: {len(runs)} ({', '.join(f'{v} {k}' for k, v in states.items())}). "
-        "Commits: " + (", ".join(f"`{c}` ({n} runs)" for c, n in commits.items()) or "none") + ".",
+        "Commits: " + (", ".join(f"`{c}` ({n} runs)" for c, n in commits.items()) or "none") + ". "
+        "Server builds: "
+        + (", ".join(f"`{b}` ({n} runs)" for b, n in builds.items()) or "none")
+        + ".",
     ]
     returns = returns_table(grouped, study.budgets)
     runtime = runtime_table(grouped)

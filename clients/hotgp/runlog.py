@@ -121,9 +121,20 @@ def atomic_pickle(path: Path, obj: Any) -> None:
         os.close(dir_fd)
 
 
-def provenance() -> dict[str, Any]:
-    """The commit this package runs at and whether tracked files differ from it."""
-    root = Path(__file__).resolve().parent
+# What can change a run: everything tracked but the docs, the studies' specs and committed
+# results (a study commits its partial results while its runs go on) and Markdown.
+_CODE_PATHS = (
+    ":(top)",
+    ":(top,exclude)docs",
+    ":(top,exclude)studies",
+    ":(top,exclude,glob)**/*.md",
+)
+
+
+def provenance(root: Path | None = None) -> dict[str, Any]:
+    """The commit this package runs at and whether tracked code differs from it (edits to
+    docs, study specs and results do not count)."""
+    root = root or Path(__file__).resolve().parent
 
     def git(*args: str) -> str | None:
         try:
@@ -135,5 +146,5 @@ def provenance() -> dict[str, Any]:
         return out.stdout.strip() if out.returncode == 0 else None
 
     commit = git("rev-parse", "HEAD")
-    dirty = git("status", "--porcelain", "--untracked-files=no")
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", *_CODE_PATHS)
     return {"commit": commit, "dirty": bool(dirty) if dirty is not None else None}

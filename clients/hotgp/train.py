@@ -639,6 +639,7 @@ class Trainer:
                     status = self.client.create(
                         self.spec.obs_dim, self.spec.act_dim, model_config(c, opts.model_overrides)
                     )
+                    self._record_server(getattr(status, "server_build", "") or None)
                     if getattr(status, "num_transitions", 0):
                         raise CheckpointError(
                             f"server model {self.client.model!r} already holds "
@@ -649,6 +650,7 @@ class Trainer:
                 self.after_step()  # step 0: the first refit, the first evaluation
             else:
                 self._restore(state)
+                self._record_resume()
                 self._open_bar()
                 self.after_step(resumed_fit=self._server_fit_since(state), resuming=True)
             while self.step < c.total_steps:
@@ -700,6 +702,43 @@ class Trainer:
             "provenance": {**provenance(), "server_build": self.opts.server_build},
         }
         (self.opts.run_dir / "config.json").write_text(json.dumps(doc, indent=2))
+
+    def _update_config(self, update: Callable[[dict[str, Any]], None]) -> None:
+        path = self.opts.run_dir / "config.json"
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return  # a run directory from before config.json: nothing to annotate
+        update(doc)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(doc, indent=2))
+        tmp.replace(path)
+
+    def _record_server(self, build: str | None) -> None:
+        """Put the server's build (from its status reply) into ``config.json``."""
+        if build is None or build == self.opts.server_build:
+            return
+
+        def update(doc: dict[str, Any]) -> None:
+            doc.setdefault("provenance", {})["server_build"] = build
+
+        self._update_config(update)
+
+    def _record_resume(self) -> None:
+        """Append this resume's commit and server build to ``config.json`` (``resumes``), so
+        a run continued at another commit or against another server says so."""
+        build = None
+        if self.client is not None:
+            try:
+                build = getattr(self.client.status(), "server_build", "") or None
+            except HotGpError:
+                build = None  # no model on the server: the resume re-creates it
+        entry = {"step": self.step, **provenance(), "server_build": build}
+
+        def update(doc: dict[str, Any]) -> None:
+            doc.setdefault("resumes", []).append(entry)
+
+        self._update_config(update)
 
     def _load_checkpoint(self) -> dict[str, Any]:
         path = self.ckpt_dir / "state.pkl"

@@ -173,7 +173,7 @@ impl Limits {
 #[derive(Debug, Parser)]
 #[command(
     name = "hotgpd",
-    version,
+    version = crate::BUILD,
     about = "The HOT-GP model server (Zenoh + SQLite)",
     after_help = "Bounds: a request past a limit gets a typed error (its code in parentheses) \
                   and the server keeps serving. Besides the flags above, each model keeps at \

@@ -66,7 +66,7 @@ impl Health {
                 .into_iter()
                 .filter(|m| ownership.owns_name(m))
                 .collect(),
-            version: env!("CARGO_PKG_VERSION").to_string(),
+            version: crate::BUILD.to_string(),
         }
     }
 }

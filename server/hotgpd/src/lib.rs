@@ -5,6 +5,10 @@
 //! transitions and snapshots in SQLite. `main.rs` is thin: it parses flags ([`config`]), opens the [`service::Service`]
 //! and calls [`server::run`].
 
+/// This build: the package version and the commit it was built from (`<commit>-dirty` when
+/// server sources differed from it), as `hotgpd --version`, health and status report it.
+pub const BUILD: &str = concat!(env!("CARGO_PKG_VERSION"), " ", env!("HOTGPD_BUILD"));
+
 pub mod array;
 pub mod bench;
 pub mod config;

@@ -378,6 +378,7 @@ impl Model {
             default_rule: Some(self.meta.default_rule),
             num_evicted: evicted,
             num_received: rows + evicted,
+            server_build: crate::BUILD.to_string(),
         }
     }
 }
