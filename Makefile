@@ -57,7 +57,7 @@ lint: $(STAMP)
 	RUSTDOCFLAGS="-D warnings" $(CARGO) doc --workspace --no-deps
 	$(PY) -m ruff check tests bench clients
 	$(PY) -m ruff format --check tests bench clients
-	$(PY) -m mypy --config-file clients/pyproject.toml clients/hotgp
+	$(PY) -m mypy --config-file clients/pyproject.toml clients/hotgp bench/hotgp_bench
 
 test-rust:
 	$(CARGO) test --release --workspace

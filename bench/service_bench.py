@@ -15,7 +15,7 @@ What it does, in one run (the machine is noisy, so both sides are measured toget
    (encode, query, server-side validation and model math, reply, decode): p50, p99, mean;
 3. (after the rounds) times 100 calls of 1000 states with fresh states and seeds: the
    "100k imagined transitions per refit" a training loop sees;
-4. runs ``hotgpd inproc-bench --data-dir <dir> --model <name> --n <n> --reps <reps>`` on
+4. runs ``hotgpd-inproc-bench --data-dir <dir> --model <name> --n <n> --reps <reps>`` on
    the same stored model (the model library called directly, no Zenoh, no protobuf), which
    prints a JSON line with ``seconds_per_call_p50`` and ``transitions_per_second``; steps
    2 and 4 alternate for ``--rounds`` rounds (these machines are shared and noisy) and the
@@ -140,7 +140,9 @@ def median_round(rounds: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def inproc_bench(binary: Path, data_dir: Path, n: int, reps: int) -> dict[str, Any]:
-    cmd = [str(binary), "inproc-bench", "--data-dir", str(data_dir), "--model", MODEL]
+    # The baseline's own binary, built beside hotgpd (`cargo build --release -p hotgpd`).
+    bench = binary.with_name("hotgpd-inproc-bench")
+    cmd = [str(bench), "--data-dir", str(data_dir), "--model", MODEL]
     cmd += ["--n", str(n), "--reps", str(reps)]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=1800)
     if proc.returncode != 0:

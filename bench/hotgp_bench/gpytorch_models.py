@@ -186,7 +186,8 @@ def predict_blocks(
         def blocks(dist: gpytorch.distributions.MultitaskMultivariateNormal) -> np.ndarray:
             dense = dist.covariance_matrix.reshape(n, t, n, t)
             idx = torch.arange(n)
-            return dense[idx, :, idx, :].numpy().copy()  # [N, T, T]
+            block: np.ndarray = dense[idx, :, idx, :].numpy().copy()  # [N, T, T]
+            return block
 
         return fdist.mean.numpy().copy(), blocks(fdist), blocks(ydist)
 
@@ -214,7 +215,8 @@ def matern52(x1: np.ndarray, x2: np.ndarray, lengthscale: np.ndarray, scale: flo
     diff = (x1[:, None, :] - x2[None, :, :]) / lengthscale
     r = np.sqrt(np.sum(diff * diff, axis=-1))
     s5r = math.sqrt(5.0) * r
-    return scale * (1.0 + s5r + (5.0 / 3.0) * r * r) * np.exp(-s5r)
+    k: np.ndarray = scale * (1.0 + s5r + (5.0 / 3.0) * r * r) * np.exp(-s5r)
+    return k
 
 
 def numpy_reference(

@@ -38,7 +38,8 @@ def gaussian_nll(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray
     chol = np.linalg.cholesky(cov)
     sol = np.linalg.solve(chol, (y - mean)[..., None])[..., 0]
     logdet = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(1)
-    return 0.5 * ((sol**2).sum(1) + logdet + y.shape[1] * math.log(2.0 * math.pi))
+    nll: np.ndarray = 0.5 * ((sol**2).sum(1) + logdet + y.shape[1] * math.log(2.0 * math.pi))
+    return nll
 
 
 def varying_outputs(y: np.ndarray) -> np.ndarray:
@@ -66,7 +67,8 @@ def empirical_shift(y: np.ndarray, mean: np.ndarray) -> np.ndarray:
     resid = y - mean
     e_s = resid[:, :-1]
     rmse = np.sqrt((e_s**2).mean(0))
-    return e_s[resid[:, -1] > 0].mean(0) / np.where(rmse > 0, rmse, 1.0)
+    shift: np.ndarray = e_s[resid[:, -1] > 0].mean(0) / np.where(rmse > 0, rmse, 1.0)
+    return shift
 
 
 def optimistic_shift(y: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> dict[str, Any]:

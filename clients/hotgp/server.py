@@ -56,20 +56,24 @@ def ask_health(
         return [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
 
 
-def find_binary(binary: str | Path | None = None) -> Path:
-    """The hotgpd binary to run; FileNotFoundError (saying how to build it) if missing."""
+def _find(binary: str | Path | None, env: str, default: Path, how: str) -> Path:
+    """``binary``, else ``$env``, else ``default``; FileNotFoundError saying ``how`` to get
+    it when the file is missing."""
     if binary is not None:
         path, origin = Path(binary), "the binary argument"
-    elif os.environ.get("HOTGPD"):
-        path, origin = Path(os.environ["HOTGPD"]), "HOTGPD"
+    elif os.environ.get(env):
+        path, origin = Path(os.environ[env]), env
     else:
-        path, origin = DEFAULT_BINARY, "the default path"
+        path, origin = default, "the default path"
     if not path.is_file():
-        raise FileNotFoundError(
-            f"hotgpd not found at {path} ({origin}): run `make setup` (or `cargo build "
-            f"--release -p hotgpd`), or set HOTGPD to the binary"
-        )
+        raise FileNotFoundError(f"{default.name} not found at {path} ({origin}): {how}")
     return path
+
+
+def find_binary(binary: str | Path | None = None) -> Path:
+    """The hotgpd binary to run; FileNotFoundError (saying how to build it) if missing."""
+    how = "run `make setup` (or `cargo build --release -p hotgpd`), or set HOTGPD to the binary"
+    return _find(binary, "HOTGPD", DEFAULT_BINARY, how)
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -293,18 +297,11 @@ class Hotgpd:
 def find_zenohd(binary: str | Path | None = None) -> Path:
     """The zenohd to run: ``binary``, else ``$ZENOHD``, else ``.tools/zenohd/bin/zenohd``
     (``make zenohd``); FileNotFoundError saying how to get it if missing."""
-    if binary is not None:
-        path, origin = Path(binary), "the binary argument"
-    elif os.environ.get("ZENOHD"):
-        path, origin = Path(os.environ["ZENOHD"]), "ZENOHD"
-    else:
-        path, origin = DEFAULT_ZENOHD, "the default path"
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"zenohd not found at {path} ({origin}): run `make zenohd` (zenohd {ZENOH_VERSION} "
-            f"from crates.io into .tools/zenohd), or set ZENOHD to the binary"
-        )
-    return path
+    how = (
+        f"run `make zenohd` (zenohd {ZENOH_VERSION} from crates.io into .tools/zenohd), "
+        "or set ZENOHD to the binary"
+    )
+    return _find(binary, "ZENOHD", DEFAULT_ZENOHD, how)
 
 
 def zenohd_version(binary: Path) -> str:

@@ -194,8 +194,6 @@ pub struct Cli {
 pub enum Command {
     /// Serve the models in the data directory (the default).
     Serve(Box<ServeArgs>),
-    /// Time HotGpModel::rollout in-process on a stored model (the Zenoh overhead baseline).
-    InprocBench(BenchArgs),
     /// Ask a running hotgpd for its health (`@hotgpd/<instance>/health`); exit 0 if it answers.
     Health(HealthArgs),
 }
@@ -255,28 +253,6 @@ pub struct HealthArgs {
     /// Seconds to wait for the answer
     #[arg(long, default_value_t = 5.0)]
     pub timeout: f64,
-}
-
-#[derive(Clone, Debug, Args)]
-pub struct BenchArgs {
-    /// Directory of the SQLite database
-    #[arg(long, default_value = DEFAULT_DATA_DIR)]
-    pub data_dir: PathBuf,
-    /// The model to load (as at restart)
-    #[arg(long)]
-    pub model: String,
-    /// States per rollout call (drawn from the stored transitions)
-    #[arg(long, default_value_t = 1000)]
-    pub n: usize,
-    /// Timed calls
-    #[arg(long, default_value_t = 50)]
-    pub reps: usize,
-    /// Seed of the state draw and of the rollouts
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// tracing filter
-    #[arg(long, default_value = "warn")]
-    pub log: String,
 }
 
 /// The settings a `hotgpd.toml` may hold (all optional; unknown keys are errors).

@@ -97,3 +97,20 @@ impl From<crate::storage::StoreError> for ServiceError {
         }
     }
 }
+
+/// Runs `f`, turning a panic (a bug: inputs are validated first) into an INTERNAL error so
+/// the request still gets its one reply.
+pub fn guarded<T>(what: &str, f: impl FnOnce() -> Result<T, ServiceError>) -> Result<T, ServiceError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(p) => {
+            let msg = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            tracing::error!("panic in {what}: {msg}");
+            Err(ServiceError::internal(format!("{what} panicked: {msg}")))
+        }
+    }
+}

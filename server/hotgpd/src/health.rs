@@ -20,7 +20,8 @@ use zenoh::Session;
 
 use crate::config::HealthArgs;
 use crate::ownership::Ownership;
-use crate::service::{valid_model_name, Service};
+use crate::service::Service;
+use crate::wire::valid_model_name;
 
 /// The first chunk of every health key.
 pub const HEALTH_ROOT: &str = "@hotgpd";

@@ -32,7 +32,6 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         None => serve(&cli.serve),
         Some(Command::Serve(args)) => serve(args.as_ref()),
-        Some(Command::InprocBench(args)) => init_logging(&args.log).and_then(|()| hotgpd::bench::run(args)),
         Some(Command::Health(args)) => init_logging("warn").and_then(|()| hotgpd::health::probe(args)),
     };
     match result {

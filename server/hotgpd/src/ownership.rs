@@ -44,7 +44,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use zenoh::key_expr::OwnedKeyExpr;
 
-use crate::service::{list_key, valid_model_name, Op};
+use crate::wire::{list_key, valid_model_name, Op};
 
 /// The lock file's name inside the data directory.
 pub const LOCK_FILE: &str = "hotgpd.lock";

@@ -4,7 +4,7 @@
 //!
 //! Threads: the async tasks only move bytes. Decoding, validation, SQLite commits and
 //! rollouts run on tokio's blocking pool (many rollouts in parallel); fits run on their
-//! own per-model threads ([`Service::fit`]). So the Zenoh runtime is never blocked by model
+//! worker threads ([`crate::fitworker`]). So the Zenoh runtime is never blocked by model
 //! math or disk.
 //!
 //! Idle models: a sweeper task unloads models that no request used for `idle_unload`
@@ -24,7 +24,6 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
-use prost::Message;
 use tokio::sync::watch;
 use tokio::task::JoinSet;
 use zenoh::query::Query;
@@ -33,8 +32,8 @@ use zenoh::Session;
 use crate::error::ServiceError;
 use crate::health;
 use crate::ownership::{Ownership, Queryable};
-use crate::pb;
-use crate::service::{check_request_size, list_key, parse_key, Op, Service};
+use crate::service::Service;
+use crate::wire::{self, check_request_size, list_key, parse_key, Encoded, Op, Reply};
 
 /// How long in-flight handlers may take to finish after a shutdown signal.
 pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
@@ -213,7 +212,7 @@ async fn handle(
         // the daemon serving that prefix answers it, never this catch-all with BAD_KEY.
         (Queryable::CatchAll, Err(e)) if !key.ends_with("/list") => {
             tracing::debug!(%key, "{e}");
-            send(&query, &key, "**", Service::error_reply(None, &e)).await;
+            send(&query, &key, "**", wire::error_reply(None, &e)).await;
             return;
         }
         // Someone else's to answer.
@@ -223,90 +222,61 @@ async fn handle(
     // Measured before the payload is copied or decoded.
     let size = query.payload().map_or(0, |p| p.len());
     if let Err(e) = check_request_size(size, service.limits()) {
-        send(&query, &key, label, Service::error_reply(op, &e)).await;
+        send(&query, &key, label, wire::error_reply(op, &e)).await;
         return;
     }
     let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-    let Some(op) = op else {
-        let svc = Arc::clone(&service);
-        let reply = match tokio::task::spawn_blocking(move || {
-            svc.handle_list(&payload, &|name| ownership.owns_under(&prefix, name))
-        })
-        .await
-        {
-            Ok(bytes) => bytes,
-            Err(e) => Service::error_reply(None, &ServiceError::internal(format!("handler failed: {e}"))),
-        };
-        send(&query, &key, label, reply).await;
-        return;
+    let failed = |op: Option<Op>, e: tokio::task::JoinError| {
+        wire::error_reply(op, &ServiceError::internal(format!("handler failed: {e}")))
     };
     let reply = match op {
-        // Queueing takes the model registry's lock, which a create may hold across
-        // an fsync: do it on a blocking thread, then wait for the fit here.
-        Op::Fit => match spawn_fit(&service, &model, payload).await {
-            Err(bytes) => bytes,
-            Ok(rx) => {
-                tokio::select! {
+        None => {
+            let svc = Arc::clone(&service);
+            tokio::task::spawn_blocking(move || svc.handle_list(&payload, &|name| ownership.owns_under(&prefix, name)))
+                .await
+                .unwrap_or_else(|e| failed(None, e))
+        }
+        // Decoding and queueing take the registry's locks: on a blocking thread; then the
+        // fit is awaited here, holding no thread.
+        Some(Op::Fit) => {
+            let (svc, name) = (Arc::clone(&service), model.clone());
+            match tokio::task::spawn_blocking(move || svc.fit_request(&name, &payload)).await {
+                Err(e) => failed(op, e),
+                Ok(Err(e)) => service.encode(op, service.version_of(&model), Err(e)),
+                Ok(Ok(rx)) => tokio::select! {
                     r = rx => match r {
-                        Ok(resp) => service.encode_fit(&resp),
-                        Err(_) => Service::error_reply(Some(op), &ServiceError::internal("the fit worker went away")),
+                        Ok(outcome) => service.encode(op, outcome.version, outcome.result.map(Reply::Fit)),
+                        Err(_) => wire::error_reply(op, &ServiceError::internal("the fit worker went away")),
                     },
-                    _ = stop.wait_for(|s| *s) => Service::error_reply(
-                        Some(op),
+                    _ = stop.wait_for(|s| *s) => wire::error_reply(
+                        op,
                         &ServiceError::internal("hotgpd is shutting down; the fit was abandoned"),
                     ),
-                }
+                },
             }
-        },
-        _ => {
+        }
+        Some(op) => {
             let svc = Arc::clone(&service);
-            match tokio::task::spawn_blocking(move || svc.handle_sync(op, &model, &payload)).await {
-                Ok(bytes) => bytes,
-                Err(e) => Service::error_reply(Some(op), &ServiceError::internal(format!("handler failed: {e}"))),
-            }
+            tokio::task::spawn_blocking(move || svc.handle(op, &model, &payload))
+                .await
+                .unwrap_or_else(|e| failed(Some(op), e))
         }
     };
     send(&query, &key, label, reply).await;
 }
 
-async fn send(query: &Query, key: &str, label: &str, reply: Vec<u8>) {
-    log_outcome(label, key, &reply);
-    if let Err(e) = query.reply(query.key_expr().clone(), reply.clone()).await {
+/// Sends the reply (logging its outcome once, at debug level).
+async fn send(query: &Query, key: &str, label: &str, reply: Encoded) {
+    match &reply.error {
+        Some(e) => tracing::debug!(op = label, %key, code = e.code, "error: {}", e.message),
+        None => tracing::debug!(op = label, %key, bytes = reply.bytes.len(), "ok"),
+    }
+    let bytes = reply.bytes;
+    if let Err(e) = query.reply(query.key_expr().clone(), bytes.clone()).await {
         // A wildcard query key cannot carry a reply sample; an error reply always can.
         tracing::debug!(%key, "reply failed ({e}); sending it as an error reply");
-        if let Err(e) = query.reply_err(reply).await {
+        if let Err(e) = query.reply_err(bytes).await {
             tracing::warn!(%key, "error reply failed too: {e}");
         }
-    }
-}
-
-async fn spawn_fit(
-    service: &Arc<Service>,
-    model: &str,
-    payload: Vec<u8>,
-) -> Result<tokio::sync::oneshot::Receiver<pb::FitResponse>, Vec<u8>> {
-    let svc = Arc::clone(service);
-    let name = model.to_string();
-    match tokio::task::spawn_blocking(move || svc.fit(&name, &payload)).await {
-        Ok(Ok(rx)) => Ok(rx),
-        Ok(Err(resp)) => Err(resp.encode_to_vec()),
-        Err(e) => Err(Service::error_reply(
-            Some(Op::Fit),
-            &ServiceError::internal(format!("handler failed: {e}")),
-        )),
-    }
-}
-
-/// Debug-logs the outcome; every response has the error at field 3.
-fn log_outcome(label: &str, key: &str, reply: &[u8]) {
-    if !tracing::enabled!(tracing::Level::DEBUG) {
-        return;
-    }
-    match pb::StatusResponse::decode(reply) {
-        Ok(pb::StatusResponse {
-            result: Some(pb::status_response::Result::Error(e)),
-            ..
-        }) => tracing::debug!(op = label, %key, code = e.code, "error: {}", e.message),
-        _ => tracing::debug!(op = label, %key, bytes = reply.len(), "ok"),
     }
 }

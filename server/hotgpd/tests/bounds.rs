@@ -4,6 +4,8 @@
 //! unloading. Requests go through `Service` directly (no Zenoh). Writes are paused with
 //! the store's test hook, so nothing here depends on timing.
 
+mod common;
+use common::raw;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -12,8 +14,9 @@ use std::time::Duration;
 use hotgpd::array::encode;
 use hotgpd::config::Limits;
 use hotgpd::pb::{self, rule::Rule as R, ErrorCode};
-use hotgpd::service::{Op, Service};
+use hotgpd::service::Service;
 use hotgpd::storage::HookPoint;
+use hotgpd::wire::Op;
 use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -77,7 +80,7 @@ fn create_req(config: &str) -> pb::CreateRequest {
 }
 
 fn create(svc: &Service, name: &str, config: &str) -> Result<pb::CreateResult, (ErrorCode, String)> {
-    match svc.create(name, &create_req(config).encode_to_vec()).result {
+    match raw::create(&svc, name, &create_req(config).encode_to_vec()).result {
         Some(pb::create_response::Result::Ok(r)) => Ok(r),
         Some(pb::create_response::Result::Error(e)) => Err((ErrorCode::try_from(e.code).unwrap(), e.message)),
         None => panic!("no result"),
@@ -85,7 +88,7 @@ fn create(svc: &Service, name: &str, config: &str) -> Result<pb::CreateResult, (
 }
 
 fn push(svc: &Service, name: &str, d: &Data) -> Result<pb::TransitionsResult, ErrorCode> {
-    match svc.transitions(name, &push_req(d).encode_to_vec()).result {
+    match raw::transitions(&svc, name, &push_req(d).encode_to_vec()).result {
         Some(pb::transitions_response::Result::Ok(r)) => Ok(r),
         Some(pb::transitions_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
         None => panic!("no result"),
@@ -93,7 +96,7 @@ fn push(svc: &Service, name: &str, d: &Data) -> Result<pb::TransitionsResult, Er
 }
 
 fn rollout(svc: &Service, name: &str, req: &pb::RolloutRequest) -> Result<pb::RolloutResult, ErrorCode> {
-    match svc.rollout(name, &req.encode_to_vec()).result {
+    match raw::rollout(&svc, name, &req.encode_to_vec()).result {
         Some(pb::rollout_response::Result::Ok(r)) => Ok(r),
         Some(pb::rollout_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
         None => panic!("no result"),
@@ -101,16 +104,16 @@ fn rollout(svc: &Service, name: &str, req: &pb::RolloutRequest) -> Result<pb::Ro
 }
 
 fn status(svc: &Service, name: &str) -> Result<pb::ModelStatus, ErrorCode> {
-    match svc.status(name, &[]).result {
+    match raw::status(&svc, name, &[]).result {
         Some(pb::status_response::Result::Ok(s)) => Ok(s),
         Some(pb::status_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
         None => panic!("no result"),
     }
 }
 
-fn fit_rx(svc: &Arc<Service>, name: &str) -> tokio::sync::oneshot::Receiver<pb::FitResponse> {
+fn fit_rx(svc: &Arc<Service>, name: &str) -> raw::PendingFit {
     let req = pb::FitRequest { from_scratch: false }.encode_to_vec();
-    svc.fit(name, &req).unwrap()
+    raw::fit(&svc, name, &req).unwrap()
 }
 
 fn fit_code(resp: &pb::FitResponse) -> Option<ErrorCode> {
@@ -125,7 +128,7 @@ fn fit(svc: &Arc<Service>, name: &str) -> pb::FitResponse {
 }
 
 fn list(svc: &Service) -> Vec<pb::ModelInfo> {
-    match svc.list(&[]).result {
+    match raw::list(&svc, &[]).result {
         Some(pb::list_response::Result::Ok(l)) => l.models,
         other => panic!("{other:?}"),
     }
@@ -274,7 +277,7 @@ fn every_size_bound_is_a_typed_error_and_the_next_request_succeeds() {
     assert_eq!(push(&svc, "m", &data(400, 5)).unwrap_err(), ErrorCode::RequestTooLarge);
     let garbage = vec![0xff; 25_001];
     for op in [Op::Create, Op::Transitions, Op::Rollout, Op::Status, Op::Delete] {
-        let r = pb::StatusResponse::decode(&svc.handle_sync(op, "m", &garbage)[..]).unwrap();
+        let r = pb::StatusResponse::decode(&raw::handle_sync(&svc, op, "m", &garbage)[..]).unwrap();
         match r.result {
             Some(pb::status_response::Result::Error(e)) => {
                 assert_eq!(e.code, ErrorCode::RequestTooLarge as i32, "{op:?}")
@@ -301,7 +304,7 @@ fn every_size_bound_is_a_typed_error_and_the_next_request_succeeds() {
         state_dim: 1_000_000,
         ..create_req("")
     };
-    let resp = svc.create("big", &huge_dims.encode_to_vec());
+    let resp = raw::create(&svc, "big", &huge_dims.encode_to_vec());
     assert!(matches!(resp.result, Some(pb::create_response::Result::Error(ref e))
         if e.code == ErrorCode::LimitExceeded as i32 && e.message.starts_with("state_dim")));
     assert!(status(&svc, "m").is_ok());
@@ -322,7 +325,7 @@ fn every_size_bound_is_a_typed_error_and_the_next_request_succeeds() {
         default_rule: search(100_000).map(|r| pb::Rule { rule: Some(r) }),
         ..create_req(SMALL)
     };
-    let resp = svc.create("r", &with_rule.encode_to_vec());
+    let resp = raw::create(&svc, "r", &with_rule.encode_to_vec());
     assert!(matches!(resp.result, Some(pb::create_response::Result::Error(ref e))
         if e.code == ErrorCode::LimitExceeded as i32));
     // clip = inf is accepted: no clipping.
@@ -347,7 +350,7 @@ fn every_size_bound_is_a_typed_error_and_the_next_request_succeeds() {
         },
     );
     fitted(&tiny, "t");
-    let r = pb::StatusResponse::decode(&tiny.handle_sync(Op::Status, "t", &[])[..]).unwrap();
+    let r = pb::StatusResponse::decode(&raw::handle_sync(&tiny, Op::Status, "t", &[])[..]).unwrap();
     assert!(matches!(r.result, Some(pb::status_response::Result::Error(ref e))
         if e.code == ErrorCode::ReplyTooLarge as i32));
 
@@ -366,7 +369,7 @@ fn every_size_bound_is_a_typed_error_and_the_next_request_succeeds() {
     assert_eq!(create(&svc, "z", SMALL).unwrap_err().0, ErrorCode::TooManyModels);
     assert_eq!(push(&svc, "z", &data(10, 1)).unwrap_err(), ErrorCode::TooManyModels);
     assert_eq!(list(&svc).len(), 3);
-    let gone = svc.delete("x", &[]);
+    let gone = raw::delete(&svc, "x", &[]);
     assert!(matches!(gone.result, Some(pb::delete_response::Result::Ok(_))));
     assert!(create(&svc, "z", SMALL).unwrap().created);
 }
@@ -411,13 +414,13 @@ fn delete_is_durable_and_the_name_can_be_reused() {
         let svc = open(dir.path(), Limits::default());
         fitted(&svc, "m");
         fitted(&svc, "keep");
-        let r = svc.delete("m", &[]);
+        let r = raw::delete(&svc, "m", &[]);
         match r.result {
             Some(pb::delete_response::Result::Ok(d)) => assert_eq!(d.num_transitions, 120),
             other => panic!("{other:?}"),
         }
         assert_eq!(status(&svc, "m").unwrap_err(), ErrorCode::UnknownModel);
-        let again = svc.delete("m", &[]);
+        let again = raw::delete(&svc, "m", &[]);
         assert!(matches!(again.result, Some(pb::delete_response::Result::Error(ref e))
             if e.code == ErrorCode::UnknownModel as i32));
         let names: Vec<String> = list(&svc).into_iter().map(|m| m.model).collect();
@@ -455,7 +458,7 @@ fn a_delete_racing_a_fit_leaves_no_snapshot_behind() {
     // for it on another thread.
     let deleter = {
         let svc = Arc::clone(&svc);
-        std::thread::spawn(move || svc.delete("m", &[]))
+        std::thread::spawn(move || raw::delete(&svc, "m", &[]))
     };
     release.send(()).unwrap();
     assert!(matches!(

@@ -1,12 +1,15 @@
 //! The handlers end to end without Zenoh: every error class, create/push/fit/rollout for
 //! every rule, fit coalescing, and restart (clean and crash-like) from the data dir.
 
+mod common;
+use common::raw;
 use std::sync::Arc;
 
 use hotgpd::array::{encode, f64s_to_le_bytes};
 use hotgpd::config::Limits;
 use hotgpd::pb::{self, rule::Rule as R, DType, ErrorCode};
-use hotgpd::service::{parse_key, Op, Service};
+use hotgpd::service::Service;
+use hotgpd::wire::{parse_key, Op};
 use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -82,11 +85,11 @@ fn create(svc: &Service, name: &str) -> pb::CreateResponse {
         config_json: SMALL.into(),
         default_rule: None,
     };
-    svc.create(name, &req.encode_to_vec())
+    raw::create(&svc, name, &req.encode_to_vec())
 }
 
 fn push_err(svc: &Service, name: &str, req: &pb::TransitionsRequest) -> Option<ErrorCode> {
-    match svc.transitions(name, &req.encode_to_vec()).result {
+    match raw::transitions(&svc, name, &req.encode_to_vec()).result {
         Some(pb::transitions_response::Result::Error(e)) => Some(ErrorCode::try_from(e.code).unwrap()),
         Some(pb::transitions_response::Result::Ok(_)) => None,
         None => panic!("no result"),
@@ -94,14 +97,14 @@ fn push_err(svc: &Service, name: &str, req: &pb::TransitionsRequest) -> Option<E
 }
 
 fn push_ok(svc: &Service, name: &str, req: &pb::TransitionsRequest) -> pb::TransitionsResult {
-    match svc.transitions(name, &req.encode_to_vec()).result {
+    match raw::transitions(&svc, name, &req.encode_to_vec()).result {
         Some(pb::transitions_response::Result::Ok(r)) => r,
         other => panic!("push failed: {other:?}"),
     }
 }
 
 fn rollout(svc: &Service, name: &str, req: &pb::RolloutRequest) -> (u64, Result<pb::RolloutResult, ErrorCode>) {
-    let resp = svc.rollout(name, &req.encode_to_vec());
+    let resp = raw::rollout(&svc, name, &req.encode_to_vec());
     let r = match resp.result {
         Some(pb::rollout_response::Result::Ok(r)) => Ok(r),
         Some(pb::rollout_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
@@ -112,7 +115,7 @@ fn rollout(svc: &Service, name: &str, req: &pb::RolloutRequest) -> (u64, Result<
 
 fn fit(svc: &Arc<Service>, name: &str, from_scratch: bool) -> pb::FitResponse {
     let req = pb::FitRequest { from_scratch }.encode_to_vec();
-    match svc.fit(name, &req) {
+    match raw::fit(&svc, name, &req) {
         Ok(rx) => rx.blocking_recv().unwrap(),
         Err(resp) => *resp,
     }
@@ -126,7 +129,7 @@ fn fit_err(resp: &pb::FitResponse) -> Option<ErrorCode> {
 }
 
 fn status(svc: &Service, name: &str) -> Result<pb::ModelStatus, ErrorCode> {
-    match svc.status(name, &[]).result {
+    match raw::status(&svc, name, &[]).result {
         Some(pb::status_response::Result::Ok(s)) => Ok(s),
         Some(pb::status_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
         None => panic!("no result"),
@@ -176,7 +179,11 @@ fn every_bad_input_gets_its_code_and_the_next_good_one_succeeds() {
         }
     };
     for op in [Op::Create, Op::Transitions, Op::Rollout, Op::Status] {
-        assert_eq!(code_of(svc.handle_sync(op, "m", &garbage)), ErrorCode::Decode, "{op:?}");
+        assert_eq!(
+            code_of(raw::handle_sync(&svc, op, "m", &garbage)),
+            ErrorCode::Decode,
+            "{op:?}"
+        );
     }
     assert_eq!(fit_err(&fit_raw(&svc, "m", &garbage)), Some(ErrorCode::Decode));
     // DECODE: an unknown enum number.
@@ -313,7 +320,7 @@ fn every_bad_input_gets_its_code_and_the_next_good_one_succeeds() {
         config_json: String::new(),
         default_rule: None,
     };
-    match svc.create("m", &same.encode_to_vec()).result {
+    match raw::create(&svc, "m", &same.encode_to_vec()).result {
         Some(pb::create_response::Result::Ok(r)) => assert!(!r.created),
         other => panic!("{other:?}"),
     }
@@ -327,7 +334,7 @@ fn every_bad_input_gets_its_code_and_the_next_good_one_succeeds() {
 }
 
 fn fit_raw(svc: &Arc<Service>, name: &str, payload: &[u8]) -> pb::FitResponse {
-    match svc.fit(name, payload) {
+    match raw::fit(&svc, name, payload) {
         Ok(rx) => rx.blocking_recv().unwrap(),
         Err(resp) => *resp,
     }
@@ -343,7 +350,7 @@ fn create_req_small() -> pb::CreateRequest {
 }
 
 fn create_err(svc: &Service, name: &str, req: &pb::CreateRequest) -> Option<ErrorCode> {
-    match svc.create(name, &req.encode_to_vec()).result {
+    match raw::create(&svc, name, &req.encode_to_vec()).result {
         Some(pb::create_response::Result::Error(e)) => Some(ErrorCode::try_from(e.code).unwrap()),
         _ => None,
     }
@@ -539,7 +546,7 @@ fn waiting_fit_requests_are_coalesced() {
     push_ok(&svc, "m", &push_req(&data(400, 9)));
     let req = pb::FitRequest { from_scratch: false }.encode_to_vec();
     // Four requests at once: the first starts a fit, the others wait for the next one.
-    let rxs: Vec<_> = (0..4).map(|_| svc.fit("m", &req).unwrap()).collect();
+    let rxs: Vec<_> = (0..4).map(|_| raw::fit(&svc, "m", &req).unwrap()).collect();
     assert!(status(&svc, "m").unwrap().fitting);
     let versions: Vec<u64> = rxs.into_iter().map(|rx| rx.blocking_recv().unwrap().version).collect();
     assert!(versions.windows(2).all(|w| w[0] <= w[1]), "{versions:?}");
@@ -556,7 +563,7 @@ fn waiting_fit_requests_are_coalesced() {
     }
     // A rollout while a fit runs is served at once by a complete version.
     let prev = status(&svc, "m").unwrap().version;
-    let rx = svc.fit("m", &req).unwrap();
+    let rx = raw::fit(&svc, "m", &req).unwrap();
     let (v, r) = rollout(&svc, "m", &rollout_req(&data(4, 1), None, 0));
     assert!(r.is_ok());
     assert!(v == prev || v == prev + 1, "{v} vs {prev}");

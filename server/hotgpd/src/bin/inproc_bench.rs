@@ -1,23 +1,67 @@
-//! `hotgpd inproc-bench`: the in-process baseline for the Zenoh overhead benchmark. Loads
-//! a model from the data directory exactly as a restart does and times
-//! `HotGpModel::rollout` with the default HOT-GP rule on `n` stored states.
+//! `hotgpd-inproc-bench`: the in-process baseline for the Zenoh overhead benchmark
+//! (`bench/service_bench.py`), a binary of its own so that it is not in the server's.
+//! Loads a model from the data directory exactly as a restart does and times
+//! `HotGpModel::rollout` with the default HOT-GP rule on `n` stored states; prints one
+//! JSON line.
 
 use std::time::Instant;
 
+use std::path::PathBuf;
+use std::process::ExitCode;
+
 use anyhow::Context;
+use clap::Parser;
+use hotgpd::config::{Limits, DEFAULT_DATA_DIR};
+use hotgpd::service::Service;
+use hotgpd::{array, rules, storage};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::array;
-use crate::config::BenchArgs;
-use crate::rules;
-use crate::service::Service;
+/// Time HotGpModel::rollout in-process on a stored model (the Zenoh overhead baseline).
+#[derive(Debug, Parser)]
+#[command(name = "hotgpd-inproc-bench", version = hotgpd::BUILD)]
+pub struct BenchArgs {
+    /// Directory of the SQLite database
+    #[arg(long, default_value = DEFAULT_DATA_DIR)]
+    pub data_dir: PathBuf,
+    /// The model to load (as at restart)
+    #[arg(long)]
+    pub model: String,
+    /// States per rollout call (drawn from the stored transitions)
+    #[arg(long, default_value_t = 1000)]
+    pub n: usize,
+    /// Timed calls
+    #[arg(long, default_value_t = 50)]
+    pub reps: usize,
+    /// Seed of the state draw and of the rollouts
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// tracing filter
+    #[arg(long, default_value = "warn")]
+    pub log: String,
+}
 
-pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+fn main() -> ExitCode {
+    let args = BenchArgs::parse();
+    let filter = tracing_subscriber::EnvFilter::try_new(&args.log).unwrap_or_else(|_| "warn".into());
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("hotgpd-inproc-bench: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: &BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.n > 0 && args.reps > 0, "--n and --reps must be at least 1");
-    let db = args.data_dir.join(crate::storage::DB_FILE);
+    let db = args.data_dir.join(storage::DB_FILE);
     anyhow::ensure!(db.exists(), "{} does not exist", db.display());
-    let service = Service::open(&args.data_dir, crate::config::Limits::default())
+    let service = Service::open(&args.data_dir, Limits::default())
         .with_context(|| format!("opening {}", args.data_dir.display()))?;
     let model = service
         .model(&args.model)
