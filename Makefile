@@ -5,7 +5,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-learner bench-router bench-many-models quality results clean zenohd docker-deploy docker-lint
+.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-learner bench-router bench-many-models bench-soak quality results clean zenohd docker-deploy docker-lint
 
 $(STAMP): requirements-dev.txt clients/requirements.txt clients/requirements-tasks.txt clients/pyproject.toml \
 		bench/pyproject.toml
@@ -113,6 +113,13 @@ bench-loop: setup
 bench-many-models: setup
 	mkdir -p runs
 	HOTGPD=$(CURDIR)/target/release/hotgpd $(PY) bench/many_models.py --out runs/bench_many_models.json
+
+# Load and soak: 16 worker processes mixing every operation against one hotgpd for
+# SOAK_SECONDS, every reply checked; per-window p50/p99 and RSS in runs/soak/ (CSV, PNG).
+SOAK_SECONDS ?= 600
+bench-soak: setup
+	mkdir -p runs
+	HOTGPD=$(CURDIR)/target/release/hotgpd $(PY) bench/soak.py --seconds $(SOAK_SECONDS) --out-dir runs/soak
 
 # Model quality on Reacher-v5 and HalfCheetah-v5 vs a skilled GPyTorch user.
 quality: setup
