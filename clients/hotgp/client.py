@@ -226,6 +226,13 @@ class Status:
     server_build: str = ""
     """The daemon's version and commit (``"0.1.0 <sha>"``; empty from a daemon older than
     the field)."""
+    recovery: str = ""
+    """What the server could not restore of this model from its data dir at load (a
+    damaged or undecodable snapshot, unreadable or corrupt batches); empty when everything
+    was restored (``docs/service.md``, "Recovery")."""
+    acknowledged_version: int = 0
+    """The highest version acknowledged for the model: ``version``, or more while a lost
+    snapshot's version is not yet superseded by a fit (then ``version`` is 0)."""
 
     @classmethod
     def from_proto(cls, msg: pb.ModelStatus, created: bool | None = None) -> Status:
@@ -248,6 +255,8 @@ class Status:
             num_evicted=msg.num_evicted,
             num_received=msg.num_received,
             server_build=msg.server_build,
+            recovery=msg.recovery,
+            acknowledged_version=msg.acknowledged_version,
         )
 
 

@@ -311,7 +311,7 @@ class StatusRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelStatus(_message.Message):
-    __slots__ = ("model", "state_dim", "action_dim", "num_transitions", "version", "fitting", "last_fit", "config_json", "default_rule", "num_evicted", "num_received", "server_build")
+    __slots__ = ("model", "state_dim", "action_dim", "num_transitions", "version", "fitting", "last_fit", "config_json", "default_rule", "num_evicted", "num_received", "server_build", "recovery", "acknowledged_version")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     STATE_DIM_FIELD_NUMBER: _ClassVar[int]
     ACTION_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -324,6 +324,8 @@ class ModelStatus(_message.Message):
     NUM_EVICTED_FIELD_NUMBER: _ClassVar[int]
     NUM_RECEIVED_FIELD_NUMBER: _ClassVar[int]
     SERVER_BUILD_FIELD_NUMBER: _ClassVar[int]
+    RECOVERY_FIELD_NUMBER: _ClassVar[int]
+    ACKNOWLEDGED_VERSION_FIELD_NUMBER: _ClassVar[int]
     model: str
     state_dim: int
     action_dim: int
@@ -336,7 +338,9 @@ class ModelStatus(_message.Message):
     num_evicted: int
     num_received: int
     server_build: str
-    def __init__(self, model: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., num_transitions: _Optional[int] = ..., version: _Optional[int] = ..., fitting: _Optional[bool] = ..., last_fit: _Optional[_Union[FitReport, _Mapping]] = ..., config_json: _Optional[str] = ..., default_rule: _Optional[_Union[Rule, _Mapping]] = ..., num_evicted: _Optional[int] = ..., num_received: _Optional[int] = ..., server_build: _Optional[str] = ...) -> None: ...
+    recovery: str
+    acknowledged_version: int
+    def __init__(self, model: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., num_transitions: _Optional[int] = ..., version: _Optional[int] = ..., fitting: _Optional[bool] = ..., last_fit: _Optional[_Union[FitReport, _Mapping]] = ..., config_json: _Optional[str] = ..., default_rule: _Optional[_Union[Rule, _Mapping]] = ..., num_evicted: _Optional[int] = ..., num_received: _Optional[int] = ..., server_build: _Optional[str] = ..., recovery: _Optional[str] = ..., acknowledged_version: _Optional[int] = ...) -> None: ...
 
 class StatusResponse(_message.Message):
     __slots__ = ("version", "ok", "error")

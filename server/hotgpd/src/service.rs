@@ -295,6 +295,33 @@ pub struct Model {
     /// The immutable version rollouts read; a fit swaps in a new one when done.
     current: ArcSwap<HotGpModel>,
     fits: Mutex<FitQueue<FitWaiter>>,
+    /// What its load from SQLite could not restore (empty: everything).
+    recovery: Recovery,
+}
+
+/// What a model's load found damaged (see `storage`'s module docs), shown in its status.
+#[derive(Clone, Debug, Default)]
+struct Recovery {
+    /// One line per problem, for the status and the log.
+    note: String,
+    /// The version of a stored snapshot that could not be restored (0: none). The model
+    /// is served unfitted until its next fit, which is version `lost_version + 1`.
+    lost_version: u64,
+}
+
+impl Recovery {
+    /// The note for a status served from `version`.
+    fn status_note(&self, version: u64) -> String {
+        if version < self.lost_version {
+            format!(
+                "{}; serving unfitted until the next fit, which will be version {}",
+                self.note,
+                self.lost_version + 1
+            )
+        } else {
+            self.note.clone()
+        }
+    }
 }
 
 /// Locks a mutex whose holder panicked anyway: every critical section here leaves the
@@ -314,6 +341,7 @@ impl Model {
             data: Mutex::new(data),
             current: ArcSwap::from_pointee(model),
             fits: Mutex::new(FitQueue::default()),
+            recovery: Recovery::default(),
         }
     }
 
@@ -379,6 +407,8 @@ impl Model {
             num_evicted: evicted,
             num_received: rows + evicted,
             server_build: crate::BUILD.to_string(),
+            recovery: self.recovery.status_note(current.version()),
+            acknowledged_version: current.version().max(self.recovery.lost_version),
         }
     }
 }
@@ -459,7 +489,17 @@ impl Service {
     pub fn open(data_dir: &Path, limits: Limits) -> anyhow::Result<Self> {
         let store = Store::open(data_dir)?;
         let mut models = HashMap::new();
-        for entry in store.index()? {
+        let index = store.index()?;
+        // What the data dir holds, in one line (damage is logged per model above/below).
+        tracing::info!(
+            database = %store.path().display(),
+            models = index.len(),
+            transitions = index.iter().map(|e| e.rows).sum::<u64>(),
+            fitted = index.iter().filter(|e| e.version > 0).count(),
+            unreadable_counters = index.iter().filter(|e| e.damage.is_some()).count(),
+            "found in the data dir"
+        );
+        for entry in index {
             let row = &entry.row;
             let settings = match ModelSettings::parse(&row.config_json) {
                 Ok(s) => s,
@@ -488,6 +528,9 @@ impl Service {
                 uid: row.uid,
                 created_unix: entry.created_unix,
             };
+            if let Some(damage) = &entry.damage {
+                tracing::error!(model = %row.name, "its counters are unreadable ({damage}); its load will keep what is intact");
+            }
             let stats = Stats::default();
             stats.rows.store(entry.rows, Ordering::Relaxed);
             stats.evicted.store(entry.evicted, Ordering::Relaxed);
@@ -601,25 +644,37 @@ impl Service {
         names
     }
 
-    /// Builds a slot's model from SQLite: its batches and last snapshot.
+    /// Builds a slot's model from SQLite: its intact batches and last snapshot. What is
+    /// damaged (an unreadable or CRC-failing batch or snapshot, a snapshot this build
+    /// cannot decode) is logged as an error, left out and named in the model's status; the
+    /// rest is served.
     fn load(&self, slot: &Slot) -> Result<Model, ServiceError> {
         let meta = &slot.meta;
         let started = Instant::now();
         let stored = self.store.load(&meta.name, meta.uid)?;
         let dims = meta.dims;
+        let mut problems = stored.problems;
+        let mut lost_version = stored.lost_snapshot;
         let restored = match &stored.snapshot {
             None => None,
             Some((version, bytes)) => {
                 slot.stats.snapshot_bytes.store(bytes.len() as u64, Ordering::Relaxed);
                 match HotGpModel::from_bytes(bytes) {
-                    Ok(m) if m.dims() == dims => Some(m),
-                    Ok(_) => {
-                        tracing::error!(model = %meta.name, version, "snapshot dims disagree with the model; serving unfitted");
+                    Ok(m) if m.dims() == dims && m.version() == *version => Some(m),
+                    Ok(m) => {
+                        problems.push(format!(
+                            "the snapshot of version {version} holds a {}x{} model of version {}",
+                            m.dims().state,
+                            m.dims().action,
+                            m.version()
+                        ));
+                        lost_version = *version;
                         None
                     }
                     // Keep serving the data (a refit recovers) rather than refusing it.
                     Err(e) => {
-                        tracing::error!(model = %meta.name, version, "snapshot does not decode ({e}); serving unfitted");
+                        problems.push(format!("the snapshot of version {version} does not decode ({e})"));
+                        lost_version = *version;
                         None
                     }
                 }
@@ -633,10 +688,27 @@ impl Service {
             evicted: stored.evicted,
             ..Data::default()
         };
-        for b in &stored.batches {
-            let batch =
-                Batch::from_row(b, dims).map_err(|e| ServiceError::internal(format!("model {:?}: {e}", meta.name)))?;
-            data.append(&batch);
+        for (i, b) in stored.batches.iter().enumerate() {
+            match Batch::from_row(b, dims) {
+                Ok(batch) => data.append(&batch),
+                Err(e) => problems.push(format!("stored batch {i} is malformed ({e})")),
+            }
+        }
+        let mut recovery = Recovery {
+            note: String::new(),
+            lost_version,
+        };
+        if !problems.is_empty() {
+            recovery.note = problems.join("; ");
+            tracing::error!(
+                model = %meta.name,
+                transitions = data.rows,
+                lost_batches = stored.lost_batches,
+                lost_rows_known = stored.lost_rows,
+                lost_version,
+                "restored with damage: {}",
+                recovery.note
+            );
         }
         tracing::info!(
             model = %meta.name,
@@ -645,7 +717,9 @@ impl Service {
             seconds = started.elapsed().as_secs_f64(),
             "loaded"
         );
-        Ok(Model::new(Arc::clone(&slot.meta), Arc::clone(&slot.stats), hot, data))
+        let mut model = Model::new(Arc::clone(&slot.meta), Arc::clone(&slot.stats), hot, data);
+        model.recovery = recovery;
+        Ok(model)
     }
 
     /// Unloads every model that no request used for `idle_secs` and that no request or
@@ -1152,6 +1226,10 @@ impl Service {
             (*current).clone()
         };
         drop(current);
+        // After a lost snapshot the count goes on from the version that was acknowledged.
+        if next.version() < model.recovery.lost_version {
+            next = next.continuing_from(model.recovery.lost_version);
+        }
         let report = next.fit(&data)?;
         drop(data);
         let bytes = next.to_bytes()?;

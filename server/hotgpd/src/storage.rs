@@ -1,7 +1,7 @@
 //! Durable state in `<data-dir>/hotgpd.sqlite3` (SQLite, WAL, `synchronous=FULL`, so a
 //! committed transaction survives a kill -9 or power loss).
 //!
-//! Schema (version 2, `PRAGMA user_version`):
+//! Schema (version 3, `PRAGMA user_version`):
 //! * `models(name PK, state_dim, action_dim, config_json, default_rule, created_unix,
 //!   uid, evicted, last_used_unix)`: `config_json` is the resolved model config (the
 //!   model library's `ModelConfig` plus the server's `max_transitions`), `default_rule`
@@ -14,11 +14,23 @@
 //!   f64 bytes, row-major (`rows × d`, `rows × m`, `rows × d`, `rows`). One blob per array
 //!   keeps a commit to a handful of page writes whatever the batch size. FIFO eviction
 //!   deletes the oldest batches and trims the oldest survivor in the same transaction as
-//!   the insert that overflowed the capacity.
-//! * `snapshots(model PK, version, bytes, written_unix)`: the last fitted model
-//!   (`HotGpModel::to_bytes`); older snapshots are replaced, they are never served again.
+//!   the insert that overflowed the capacity. `crc` is the CRC-32 of the row (see
+//!   [`batch_crc`]).
+//! * `snapshots(model PK, version, bytes, written_unix, crc)`: the last fitted model
+//!   (`HotGpModel::to_bytes`) and the CRC-32 of its version and bytes; older snapshots
+//!   are replaced, they are never served again.
 //!
-//! Version 1 databases (no `uid`, `evicted`, `last_used_unix`) are migrated in place at open.
+//! Version 1 databases (no `uid`, `evicted`, `last_used_unix`) and version 2 ones (no
+//! `crc`) are migrated in place at open; rows written before version 3 have a NULL `crc`
+//! and are not checked.
+//!
+//! Damage. SQLite notices a damaged page of its tree when a read crosses it, but not
+//! changed bytes inside a blob: the CRCs catch those. A model's data is therefore read
+//! batch by batch ([`Store::load`]): a batch that is unreadable or fails its CRC is left
+//! out and reported in [`StoredData::problems`], and a snapshot that does the same is
+//! reported with its version, so the server serves what is intact and says what is not.
+//! The index read at start falls back to one query per model when the one over all
+//! models fails ([`Store::index`]). Nothing damaged is deleted or rewritten.
 //!
 //! Blocking: every method does disk I/O; call them from blocking threads, never from the
 //! async runtime.
@@ -29,7 +41,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use rusqlite::{params, Connection, OptionalExtension, Transaction};
 
-const SCHEMA_VERSION: i64 = 2;
+const SCHEMA_VERSION: i64 = 3;
 pub const DB_FILE: &str = "hotgpd.sqlite3";
 
 /// What defines a model apart from its data and weights.
@@ -69,15 +81,26 @@ pub struct IndexEntry {
     pub bytes: u64,
     /// Version of the stored snapshot (0: none).
     pub version: u64,
+    /// Why the counters could not be read (a damaged page); they are 0 then, and the
+    /// model's load says what is left.
+    pub damage: Option<String>,
 }
 
 /// A model's data as loaded on its first request.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StoredData {
+    /// The intact batches, in commit order.
     pub batches: Vec<BatchRow>,
-    /// `(version, bytes)` of the last snapshot.
+    /// `(version, bytes)` of the last snapshot, if it is intact.
     pub snapshot: Option<(u64, Vec<u8>)>,
     pub evicted: u64,
+    /// Version of a stored snapshot that could not be read or failed its CRC (0: none).
+    pub lost_snapshot: u64,
+    /// Batches left out (unreadable or failing their CRC) and their rows, where known.
+    pub lost_batches: u64,
+    pub lost_rows: u64,
+    /// What was damaged, one line each.
+    pub problems: Vec<String>,
 }
 
 /// Oldest rows to drop in the transaction of an append: `rows` rows of a model whose
@@ -211,6 +234,16 @@ impl Store {
                  COMMIT;",
             )?;
         }
+        if version < 3 {
+            // Version 2: the CRCs (NULL for the rows already there: not checked).
+            conn.execute_batch(
+                "BEGIN;
+                 ALTER TABLE batches ADD COLUMN crc INTEGER;
+                 ALTER TABLE snapshots ADD COLUMN crc INTEGER;
+                 PRAGMA user_version = 3;
+                 COMMIT;",
+            )?;
+        }
         let reader = Connection::open_with_flags(
             &path,
             rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX,
@@ -280,14 +313,16 @@ impl Store {
         }
         check_uid(&tx, model, uid)?;
         tx.execute(
-            "INSERT INTO batches(model, rows, states, actions, next_states, rewards) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            "INSERT INTO batches(model, rows, states, actions, next_states, rewards, crc)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
             params![
                 model,
                 to_i64(batch.rows),
                 batch.states,
                 batch.actions,
                 batch.next_states,
-                batch.rewards
+                batch.rewards,
+                batch_crc(batch),
             ],
         )?;
         if let Some(e) = evict {
@@ -308,10 +343,16 @@ impl Store {
         let tx = conn.transaction()?;
         check_uid(&tx, model, uid)?;
         tx.execute(
-            "INSERT INTO snapshots(model, version, bytes, written_unix) VALUES (?1, ?2, ?3, ?4)
+            "INSERT INTO snapshots(model, version, bytes, written_unix, crc) VALUES (?1, ?2, ?3, ?4, ?5)
              ON CONFLICT(model) DO UPDATE SET version = excluded.version, bytes = excluded.bytes,
-                 written_unix = excluded.written_unix",
-            params![model, i64::try_from(version).unwrap_or(i64::MAX), bytes, now_unix()],
+                 written_unix = excluded.written_unix, crc = excluded.crc",
+            params![
+                model,
+                i64::try_from(version).unwrap_or(i64::MAX),
+                bytes,
+                now_unix(),
+                snapshot_crc(version, bytes)
+            ],
         )?;
         tx.execute(
             "UPDATE models SET last_used_unix = ?2 WHERE name = ?1",
@@ -353,8 +394,26 @@ impl Store {
 
     /// Every model's definition and counters, without reading any data blob (SQLite keeps
     /// a blob's length in the record header).
+    ///
+    /// If the query over all models fails (a damaged page of `batches` or `snapshots`),
+    /// each model is asked on its own and those whose counters cannot be read get
+    /// [`IndexEntry::damage`]; only an unreadable `models` table is an error.
     pub fn index(&self) -> rusqlite::Result<Vec<IndexEntry>> {
         let conn = self.reader();
+        match Self::index_all(&conn) {
+            Ok(entries) => Ok(entries),
+            Err(e) => {
+                tracing::error!(
+                    database = %self.path.display(),
+                    "reading the index failed ({e}); reading each model on its own. quick_check: {}",
+                    quick_check(&conn)
+                );
+                Self::index_each(&conn)
+            }
+        }
+    }
+
+    fn index_all(conn: &Connection) -> rusqlite::Result<Vec<IndexEntry>> {
         let mut stmt = conn.prepare(
             "SELECT m.name, m.state_dim, m.action_dim, m.config_json, m.default_rule, m.uid,
                     m.created_unix, m.last_used_unix, m.evicted,
@@ -370,26 +429,76 @@ impl Store {
         )?;
         let it = stmt.query_map([], |r| {
             Ok(IndexEntry {
-                row: ModelRow {
-                    name: r.get(0)?,
-                    state_dim: to_usize(r.get(1)?)?,
-                    action_dim: to_usize(r.get(2)?)?,
-                    config_json: r.get(3)?,
-                    default_rule: r.get(4)?,
-                    uid: uid_from_sql(r.get(5)?),
-                },
+                row: model_row(r)?,
                 created_unix: r.get(6)?,
                 last_used_unix: r.get(7)?,
                 evicted: to_u64(r.get(8)?),
                 rows: to_u64(r.get(9)?),
                 bytes: to_u64(r.get::<_, i64>(10)?) + to_u64(r.get::<_, i64>(12)?),
                 version: to_u64(r.get(11)?),
+                damage: None,
             })
         })?;
         it.collect()
     }
 
-    /// The model's batches (in commit order) and last snapshot.
+    /// The index model by model: the definitions, then each model's counters (through the
+    /// `batches_by_model` index and the snapshot's primary key, so a damaged page costs
+    /// only the models whose rows are on it).
+    fn index_each(conn: &Connection) -> rusqlite::Result<Vec<IndexEntry>> {
+        let mut stmt = conn.prepare(
+            "SELECT name, state_dim, action_dim, config_json, default_rule, uid,
+                    created_unix, last_used_unix, evicted
+             FROM models ORDER BY name",
+        )?;
+        let entries = stmt
+            .query_map([], |r| {
+                Ok(IndexEntry {
+                    row: model_row(r)?,
+                    created_unix: r.get(6)?,
+                    last_used_unix: r.get(7)?,
+                    evicted: to_u64(r.get(8)?),
+                    rows: 0,
+                    bytes: 0,
+                    version: 0,
+                    damage: None,
+                })
+            })?
+            .collect::<rusqlite::Result<Vec<_>>>()?;
+        let counters = |name: &str| -> rusqlite::Result<(u64, u64, u64)> {
+            let (rows, bytes): (i64, i64) = conn.query_row(
+                "SELECT COALESCE(SUM(rows), 0),
+                        COALESCE(SUM(LENGTH(states) + LENGTH(actions) + LENGTH(next_states)
+                                     + LENGTH(rewards)), 0)
+                 FROM batches WHERE model = ?1",
+                [name],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )?;
+            let snap: Option<(i64, i64)> = conn
+                .query_row(
+                    "SELECT version, LENGTH(bytes) FROM snapshots WHERE model = ?1",
+                    [name],
+                    |r| Ok((r.get(0)?, r.get(1)?)),
+                )
+                .optional()?;
+            let (version, snap_bytes) = snap.unwrap_or((0, 0));
+            Ok((to_u64(rows), to_u64(bytes) + to_u64(snap_bytes), to_u64(version)))
+        };
+        Ok(entries
+            .into_iter()
+            .map(|mut e| {
+                match counters(&e.row.name) {
+                    Ok((rows, bytes, version)) => (e.rows, e.bytes, e.version) = (rows, bytes, version),
+                    Err(err) => e.damage = Some(err.to_string()),
+                }
+                e
+            })
+            .collect())
+    }
+
+    /// The model's intact batches (in commit order) and last snapshot, and what was left
+    /// out as damaged (see the module docs). An error only when not even the list of its
+    /// batches can be read.
     pub fn load(&self, model: &str, uid: u64) -> Result<StoredData, StoreError> {
         let conn = self.reader();
         // One read transaction: the batches, counters and snapshot of one commit.
@@ -408,33 +517,124 @@ impl Store {
             )
             .optional()?;
         let evicted = evicted.ok_or_else(|| StoreError::Gone(model.to_string()))?;
-        let batches = {
-            let mut stmt = conn.prepare(
-                "SELECT rows, states, actions, next_states, rewards FROM batches WHERE model = ?1 ORDER BY id",
-            )?;
-            let it = stmt.query_map([model], |r| {
-                Ok(BatchRow {
-                    rows: to_usize(r.get(0)?)?,
-                    states: r.get(1)?,
-                    actions: r.get(2)?,
-                    next_states: r.get(3)?,
-                    rewards: r.get(4)?,
-                })
-            })?;
-            it.collect::<rusqlite::Result<Vec<_>>>()?
-        };
-        let snapshot = conn
-            .query_row("SELECT version, bytes FROM snapshots WHERE model = ?1", [model], |r| {
-                Ok((r.get::<_, i64>(0)?, r.get::<_, Vec<u8>>(1)?))
-            })
-            .optional()?
-            .map(|(v, b)| (to_u64(v), b));
-        Ok(StoredData {
-            batches,
-            snapshot,
+        let mut out = StoredData {
+            batches: Vec::new(),
+            snapshot: None,
             evicted: to_u64(evicted),
-        })
+            lost_snapshot: 0,
+            lost_batches: 0,
+            lost_rows: 0,
+            problems: Vec::new(),
+        };
+        // The ids alone come from the index (model, id), without touching the table.
+        let ids = conn
+            .prepare("SELECT id FROM batches INDEXED BY batches_by_model WHERE model = ?1 ORDER BY id")?
+            .query_map([model], |r| r.get::<_, i64>(0))?
+            .collect::<rusqlite::Result<Vec<_>>>()?;
+        let mut stmt =
+            conn.prepare("SELECT rows, states, actions, next_states, rewards, crc FROM batches WHERE id = ?1")?;
+        for id in ids {
+            let read = stmt.query_row([id], |r| {
+                Ok((
+                    BatchRow {
+                        rows: to_usize(r.get(0)?)?,
+                        states: r.get(1)?,
+                        actions: r.get(2)?,
+                        next_states: r.get(3)?,
+                        rewards: r.get(4)?,
+                    },
+                    r.get::<_, Option<i64>>(5)?,
+                ))
+            });
+            match read {
+                Ok((batch, crc)) if crc.is_none_or(|c| c == batch_crc(&batch)) => out.batches.push(batch),
+                Ok((batch, _)) => {
+                    out.lost_batches += 1;
+                    out.lost_rows += batch.rows as u64;
+                    out.problems
+                        .push(format!("batch {id} ({} rows) fails its CRC", batch.rows));
+                }
+                Err(e) => {
+                    out.lost_batches += 1;
+                    out.problems.push(format!("batch {id} is unreadable: {e}"));
+                }
+            }
+        }
+        let version: Option<i64> = match conn
+            .query_row("SELECT version FROM snapshots WHERE model = ?1", [model], |r| r.get(0))
+            .optional()
+        {
+            Ok(v) => v,
+            Err(e) => {
+                out.problems.push(format!("the snapshot's row is unreadable: {e}"));
+                None
+            }
+        };
+        if let Some(version) = version {
+            let version = to_u64(version);
+            let read = conn.query_row("SELECT bytes, crc FROM snapshots WHERE model = ?1", [model], |r| {
+                Ok((r.get::<_, Vec<u8>>(0)?, r.get::<_, Option<i64>>(1)?))
+            });
+            match read {
+                Ok((bytes, crc)) if crc.is_none_or(|c| c == snapshot_crc(version, &bytes)) => {
+                    out.snapshot = Some((version, bytes));
+                }
+                Ok(_) => {
+                    out.lost_snapshot = version;
+                    out.problems
+                        .push(format!("the snapshot of version {version} fails its CRC"));
+                }
+                Err(e) => {
+                    out.lost_snapshot = version;
+                    out.problems
+                        .push(format!("the snapshot of version {version} is unreadable: {e}"));
+                }
+            }
+        }
+        Ok(out)
     }
+}
+
+/// The first findings of `PRAGMA quick_check` (for the log), or why it could not run.
+fn quick_check(conn: &Connection) -> String {
+    let run = || -> rusqlite::Result<Vec<String>> {
+        let mut stmt = conn.prepare("PRAGMA quick_check(5)")?;
+        let rows = stmt.query_map([], |r| r.get::<_, String>(0))?;
+        rows.collect()
+    };
+    match run() {
+        Ok(lines) => lines.join("; "),
+        Err(e) => format!("could not run ({e})"),
+    }
+}
+
+fn model_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<ModelRow> {
+    Ok(ModelRow {
+        name: r.get(0)?,
+        state_dim: to_usize(r.get(1)?)?,
+        action_dim: to_usize(r.get(2)?)?,
+        config_json: r.get(3)?,
+        default_rule: r.get(4)?,
+        uid: uid_from_sql(r.get(5)?),
+    })
+}
+
+/// CRC-32 (IEEE) of a batch: its row count (u64 LE), then its four arrays' bytes.
+pub fn batch_crc(b: &BatchRow) -> i64 {
+    let mut h = crc32fast::Hasher::new();
+    h.update(&(b.rows as u64).to_le_bytes());
+    for part in [&b.states, &b.actions, &b.next_states, &b.rewards] {
+        h.update(part);
+    }
+    i64::from(h.finalize())
+}
+
+/// CRC-32 (IEEE) of a snapshot: its version (u64 LE), then its bytes.
+pub fn snapshot_crc(version: u64, bytes: &[u8]) -> i64 {
+    let mut h = crc32fast::Hasher::new();
+    h.update(&version.to_le_bytes());
+    h.update(bytes);
+    i64::from(h.finalize())
 }
 
 fn insert_model(conn: &Connection, row: &ModelRow) -> rusqlite::Result<()> {
@@ -485,16 +685,41 @@ fn evict_oldest(tx: &Transaction<'_>, model: &str, e: Eviction) -> Result<(), St
             tx.execute("DELETE FROM batches WHERE id = ?1", [id])?;
             left -= rows;
         } else {
-            let k = to_i64(left);
-            let (s, a) = (to_i64(e.state_dim * 8), to_i64(e.action_dim * 8));
+            // Cut the front `left` rows off the oldest survivor and write its new CRC.
+            let mut b = tx.query_row(
+                "SELECT rows, states, actions, next_states, rewards FROM batches WHERE id = ?1",
+                [id],
+                |r| {
+                    Ok(BatchRow {
+                        rows: to_usize(r.get(0)?)?,
+                        states: r.get(1)?,
+                        actions: r.get(2)?,
+                        next_states: r.get(3)?,
+                        rewards: r.get(4)?,
+                    })
+                },
+            )?;
+            let cut = |v: &mut Vec<u8>, width: usize| {
+                v.drain(..(left * width).min(v.len()));
+            };
+            cut(&mut b.states, e.state_dim * 8);
+            cut(&mut b.actions, e.action_dim * 8);
+            cut(&mut b.next_states, e.state_dim * 8);
+            cut(&mut b.rewards, 8);
+            b.rows -= left;
             tx.execute(
-                "UPDATE batches SET rows = rows - ?2,
-                     states = substr(states, ?2 * ?3 + 1),
-                     actions = substr(actions, ?2 * ?4 + 1),
-                     next_states = substr(next_states, ?2 * ?3 + 1),
-                     rewards = substr(rewards, ?2 * 8 + 1)
+                "UPDATE batches SET rows = ?2, states = ?3, actions = ?4, next_states = ?5,
+                     rewards = ?6, crc = ?7
                  WHERE id = ?1",
-                params![id, k, s, a],
+                params![
+                    id,
+                    to_i64(b.rows),
+                    b.states,
+                    b.actions,
+                    b.next_states,
+                    b.rewards,
+                    batch_crc(&b)
+                ],
             )?;
             left = 0;
         }
@@ -658,6 +883,48 @@ mod tests {
             )
             .unwrap();
         assert_eq!(left, 0);
+    }
+
+    #[test]
+    fn a_changed_blob_fails_its_crc_and_is_left_out() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Store::open(dir.path()).unwrap();
+        s.append_batch("a", 7, Some(&row("a")), &batch(3, 0), None).unwrap();
+        s.append_batch("a", 7, None, &batch(2, 10), None).unwrap();
+        s.put_snapshot("a", 7, 4, b"snap").unwrap();
+        {
+            // What a damaged page does to a blob: its bytes change, SQLite cannot tell.
+            let conn = s.conn();
+            conn.execute(
+                "UPDATE batches SET rewards = zeroblob(24) WHERE id = (SELECT MIN(id) FROM batches)",
+                [],
+            )
+            .unwrap();
+            conn.execute("UPDATE snapshots SET bytes = x'00'", []).unwrap();
+        }
+        let a = s.load("a", 7).unwrap();
+        assert_eq!(a.batches, vec![batch(2, 10)]);
+        assert_eq!((a.lost_batches, a.lost_rows, a.lost_snapshot), (1, 3, 4));
+        assert_eq!(a.snapshot, None);
+        assert_eq!(a.problems.len(), 2, "{:?}", a.problems);
+        // The counters still count what is stored (damage shows at load).
+        assert_eq!(s.index().unwrap()[0].rows, 5);
+    }
+
+    #[test]
+    fn a_trimmed_batch_keeps_a_valid_crc() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Store::open(dir.path()).unwrap();
+        let e = Some(Eviction {
+            rows: 2,
+            state_dim: 2,
+            action_dim: 1,
+        });
+        s.append_batch("a", 7, Some(&row("a")), &batch(3, 0), None).unwrap();
+        s.append_batch("a", 7, None, &batch(3, 10), e).unwrap();
+        let a = s.load("a", 7).unwrap();
+        assert_eq!(a.batches, vec![batch(1, 2), batch(3, 10)]);
+        assert_eq!((a.lost_batches, a.evicted), (0, 2), "{:?}", a.problems);
     }
 
     #[test]

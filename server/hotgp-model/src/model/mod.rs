@@ -87,4 +87,12 @@ impl HotGpModel {
         m.version = self.version;
         Ok(m)
     }
+
+    /// This model with its version count raised to at least `version`, so its next fit
+    /// is `version + 1` (a server whose stored snapshot of `version` is lost serves an
+    /// unfitted model, and must not number its next fit below what it acknowledged).
+    pub fn continuing_from(mut self, version: u64) -> Self {
+        self.version = self.version.max(version);
+        self
+    }
 }
