@@ -301,6 +301,24 @@ def test_damaged_database_page_costs_only_its_batch(
     assert "restored with damage" in server.log_tail(20_000), server.log_tail()
 
 
+def test_unreadable_models_table_stops_the_start_and_says_why(
+    hotgpd_factory: Callable[..., Hotgpd],
+) -> None:
+    """The one fault with nothing left to serve: the page of the model definitions."""
+    server = hotgpd_factory()
+    with server.client("gone") as client:
+        fitted_model(client, n=100)
+    assert server.stop() == 0
+    db = db_path(server)
+    (page,) = [p for name, p, t in _pages(db) if name == "models" and t == "leaf"]
+    _overwrite_page(db, page, seed=3)
+    with pytest.raises(RuntimeError) as info:
+        hotgpd_factory(data_dir=server.data_dir)
+    message = str(info.value)
+    assert "exited with 1" in message and "models table is unreadable" in message, message
+    assert "restore the data dir" in message
+
+
 # ---- a full disk --------------------------------------------------------------------------
 
 
@@ -355,6 +373,7 @@ def test_full_disk_refuses_writes_with_storage_and_keeps_serving(
         # room) or fails with STORAGE and keeps serving the old version.
         assert client.status().num_transitions == acked
         assert client.rollout(*PROBE, "mean").version == version
+        assert [m.num_transitions for m in client.list_models()] == [acked]
         try:
             version = client.fit().version
         except HotGpError as exc:
@@ -496,4 +515,7 @@ def test_twenty_kill_9_rounds_under_mixed_load_lose_no_ack(
                 assert status.version >= fit_acked, (round_, status.version, fit_acked)
                 assert status.acknowledged_version == status.version
                 fit_acked = status.version
+                if fit_acked:
+                    with server.client(model) as client:
+                        assert client.rollout(*PROBE, "mean").version == fit_acked
     assert fit_acked >= 1, "no fit finished in twenty rounds"

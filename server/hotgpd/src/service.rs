@@ -489,7 +489,13 @@ impl Service {
     pub fn open(data_dir: &Path, limits: Limits) -> anyhow::Result<Self> {
         let store = Store::open(data_dir)?;
         let mut models = HashMap::new();
-        let index = store.index()?;
+        let index = store.index().map_err(|e| {
+            // Not even the model definitions: nothing can be served from this data dir.
+            anyhow::anyhow!(
+                "{}: the models table is unreadable ({e}); nothing can be served from it: restore the data dir from a copy, or move it away to start empty",
+                store.path().display()
+            )
+        })?;
         // What the data dir holds, in one line (damage is logged per model above/below).
         tracing::info!(
             database = %store.path().display(),
