@@ -150,6 +150,10 @@ impl Fitter {
             (*current).clone()
         };
         drop(current);
+        // After a lost snapshot the count goes on from the version that was acknowledged.
+        if next.version() < model.recovery.lost_version {
+            next = next.continuing_from(model.recovery.lost_version);
+        }
         let report = next.fit(&data)?;
         drop(data);
         let bytes = next.to_bytes()?;

@@ -209,6 +209,33 @@ pub struct Model {
     /// The immutable version rollouts read; a fit swaps in a new one when done.
     pub(crate) current: ArcSwap<HotGpModel>,
     pub(crate) fits: Mutex<FitQueue<FitWaiter>>,
+    /// What its load from SQLite could not restore (empty: everything).
+    pub(crate) recovery: Recovery,
+}
+
+/// What a model's load found damaged (see `storage`'s module docs), shown in its status.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Recovery {
+    /// One line per problem, for the status and the log.
+    pub(crate) note: String,
+    /// The version of a stored snapshot that could not be restored (0: none). The model
+    /// is served unfitted until its next fit, which is version `lost_version + 1`.
+    pub(crate) lost_version: u64,
+}
+
+impl Recovery {
+    /// The note for a status served from `version`.
+    fn status_note(&self, version: u64) -> String {
+        if version < self.lost_version {
+            format!(
+                "{}; serving unfitted until the next fit, which will be version {}",
+                self.note,
+                self.lost_version + 1
+            )
+        } else {
+            self.note.clone()
+        }
+    }
 }
 
 /// Locks a mutex whose holder panicked anyway: every critical section here leaves the
@@ -228,6 +255,7 @@ impl Model {
             data: Mutex::new(data),
             current: ArcSwap::from_pointee(model),
             fits: Mutex::new(FitQueue::default()),
+            recovery: Recovery::default(),
         }
     }
 
@@ -271,7 +299,7 @@ impl Model {
 
     pub fn status(&self) -> pb::ModelStatus {
         // Both under the fits lock, which a fit holds to swap its version in and stop
-        // `fitting` (see `Service::fit_model`): never the new version with its fit running.
+        // `fitting` (see `crate::fitworker`): never the new version with its fit running.
         let (current, fitting) = {
             let fits = lock(&self.fits);
             (self.current(), fits.is_running())
@@ -293,6 +321,8 @@ impl Model {
             num_evicted: evicted,
             num_received: rows + evicted,
             server_build: crate::BUILD.to_string(),
+            recovery: self.recovery.status_note(current.version()),
+            acknowledged_version: current.version().max(self.recovery.lost_version),
         }
     }
 }

@@ -18,7 +18,7 @@ use hotgp_model::model::{Dims, HotGpModel};
 use prost::Message;
 
 use crate::error::ServiceError;
-use crate::model::{lock, Batch, Data, Meta, Model, Stats};
+use crate::model::{lock, Batch, Data, Meta, Model, Recovery, Stats};
 use crate::modelconf::ModelSettings;
 use crate::pb::{self, ErrorCode};
 use crate::storage::{now_unix, Store};
@@ -75,7 +75,23 @@ impl Registry {
     /// disk, untouched; the others are served.
     pub fn open(store: Arc<Store>, max_models: usize) -> anyhow::Result<Self> {
         let mut models = HashMap::new();
-        for entry in store.index()? {
+        let index = store.index().map_err(|e| {
+            // Not even the model definitions: nothing can be served from this data dir.
+            anyhow::anyhow!(
+                "{}: the models table is unreadable ({e}); nothing can be served from it: restore the data dir from a copy, or move it away to start empty",
+                store.path().display()
+            )
+        })?;
+        // What the data dir holds, in one line (damage is logged per model above/below).
+        tracing::info!(
+            database = %store.path().display(),
+            models = index.len(),
+            transitions = index.iter().map(|e| e.rows).sum::<u64>(),
+            fitted = index.iter().filter(|e| e.version > 0).count(),
+            unreadable_counters = index.iter().filter(|e| e.damage.is_some()).count(),
+            "found in the data dir"
+        );
+        for entry in index {
             let row = &entry.row;
             let settings = match ModelSettings::parse(&row.config_json) {
                 Ok(s) => s,
@@ -103,6 +119,9 @@ impl Registry {
                 uid: row.uid,
                 created_unix: entry.created_unix,
             };
+            if let Some(damage) = &entry.damage {
+                tracing::error!(model = %row.name, "its counters are unreadable ({damage}); its load will keep what is intact");
+            }
             let stats = Stats::default();
             stats.rows.store(entry.rows, Ordering::Relaxed);
             stats.evicted.store(entry.evicted, Ordering::Relaxed);
@@ -216,25 +235,37 @@ impl Registry {
         models
     }
 
-    /// Builds a slot's model from SQLite: its batches and last snapshot.
+    /// Builds a slot's model from SQLite: its intact batches and last snapshot. What is
+    /// damaged (an unreadable or CRC-failing batch or snapshot, a snapshot this build
+    /// cannot decode) is logged as an error, left out and named in the model's status; the
+    /// rest is served.
     fn load(&self, slot: &Slot) -> Result<Model, ServiceError> {
         let meta = &slot.meta;
         let started = Instant::now();
         let stored = self.store.load(&meta.name, meta.uid)?;
         let dims = meta.dims;
+        let mut problems = stored.problems;
+        let mut lost_version = stored.lost_snapshot;
         let restored = match &stored.snapshot {
             None => None,
             Some((version, bytes)) => {
                 slot.stats.snapshot_bytes.store(bytes.len() as u64, Ordering::Relaxed);
                 match HotGpModel::from_bytes(bytes) {
-                    Ok(m) if m.dims() == dims => Some(m),
-                    Ok(_) => {
-                        tracing::error!(model = %meta.name, version, "snapshot dims disagree with the model; serving unfitted");
+                    Ok(m) if m.dims() == dims && m.version() == *version => Some(m),
+                    Ok(m) => {
+                        problems.push(format!(
+                            "the snapshot of version {version} holds a {}x{} model of version {}",
+                            m.dims().state,
+                            m.dims().action,
+                            m.version()
+                        ));
+                        lost_version = *version;
                         None
                     }
                     // Keep serving the data (a refit recovers) rather than refusing it.
                     Err(e) => {
-                        tracing::error!(model = %meta.name, version, "snapshot does not decode ({e}); serving unfitted");
+                        problems.push(format!("the snapshot of version {version} does not decode ({e})"));
+                        lost_version = *version;
                         None
                     }
                 }
@@ -248,10 +279,27 @@ impl Registry {
             evicted: stored.evicted,
             ..Data::default()
         };
-        for b in &stored.batches {
-            let batch =
-                Batch::from_row(b, dims).map_err(|e| ServiceError::internal(format!("model {:?}: {e}", meta.name)))?;
-            data.append(&batch);
+        for (i, b) in stored.batches.iter().enumerate() {
+            match Batch::from_row(b, dims) {
+                Ok(batch) => data.append(&batch),
+                Err(e) => problems.push(format!("stored batch {i} is malformed ({e})")),
+            }
+        }
+        let mut recovery = Recovery {
+            note: String::new(),
+            lost_version,
+        };
+        if !problems.is_empty() {
+            recovery.note = problems.join("; ");
+            tracing::error!(
+                model = %meta.name,
+                transitions = data.rows,
+                lost_batches = stored.lost_batches,
+                lost_rows_known = stored.lost_rows,
+                lost_version,
+                "restored with damage: {}",
+                recovery.note
+            );
         }
         tracing::info!(
             model = %meta.name,
@@ -260,7 +308,9 @@ impl Registry {
             seconds = started.elapsed().as_secs_f64(),
             "loaded"
         );
-        Ok(Model::new(Arc::clone(&slot.meta), Arc::clone(&slot.stats), hot, data))
+        let mut model = Model::new(Arc::clone(&slot.meta), Arc::clone(&slot.stats), hot, data);
+        model.recovery = recovery;
+        Ok(model)
     }
 
     /// Unloads every model that no request used for `idle_secs` and that no request or
