@@ -341,7 +341,9 @@ fn every_size_bound_is_a_typed_error_and_the_next_request_succeeds() {
     assert!(rollout(&svc, "m", &rollout_req(100, None, false)).is_ok());
     // The exact encoded size of any reply, checked before it is encoded: a status with
     // its fit report is over a 100-byte limit.
+    // (Fitted under the default limits: its create's reply, with the config, is over 100.)
     let tiny_dir = tempfile::tempdir().unwrap();
+    fitted(&open(tiny_dir.path(), Limits::default()), "t");
     let tiny = open(
         tiny_dir.path(),
         Limits {
@@ -349,7 +351,6 @@ fn every_size_bound_is_a_typed_error_and_the_next_request_succeeds() {
             ..Limits::default()
         },
     );
-    fitted(&tiny, "t");
     let r = pb::StatusResponse::decode(&raw::handle_sync(&tiny, Op::Status, "t", &[])[..]).unwrap();
     assert!(matches!(r.result, Some(pb::status_response::Result::Error(ref e))
         if e.code == ErrorCode::ReplyTooLarge as i32));
