@@ -80,7 +80,7 @@ fn create_req(config: &str) -> pb::CreateRequest {
 }
 
 fn create(svc: &Service, name: &str, config: &str) -> Result<pb::CreateResult, (ErrorCode, String)> {
-    match raw::create(&svc, name, &create_req(config).encode_to_vec()).result {
+    match raw::create(svc, name, &create_req(config).encode_to_vec()).result {
         Some(pb::create_response::Result::Ok(r)) => Ok(r),
         Some(pb::create_response::Result::Error(e)) => Err((ErrorCode::try_from(e.code).unwrap(), e.message)),
         None => panic!("no result"),
@@ -88,7 +88,7 @@ fn create(svc: &Service, name: &str, config: &str) -> Result<pb::CreateResult, (
 }
 
 fn push(svc: &Service, name: &str, d: &Data) -> Result<pb::TransitionsResult, ErrorCode> {
-    match raw::transitions(&svc, name, &push_req(d).encode_to_vec()).result {
+    match raw::transitions(svc, name, &push_req(d).encode_to_vec()).result {
         Some(pb::transitions_response::Result::Ok(r)) => Ok(r),
         Some(pb::transitions_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
         None => panic!("no result"),
@@ -96,7 +96,7 @@ fn push(svc: &Service, name: &str, d: &Data) -> Result<pb::TransitionsResult, Er
 }
 
 fn rollout(svc: &Service, name: &str, req: &pb::RolloutRequest) -> Result<pb::RolloutResult, ErrorCode> {
-    match raw::rollout(&svc, name, &req.encode_to_vec()).result {
+    match raw::rollout(svc, name, &req.encode_to_vec()).result {
         Some(pb::rollout_response::Result::Ok(r)) => Ok(r),
         Some(pb::rollout_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
         None => panic!("no result"),
@@ -104,7 +104,7 @@ fn rollout(svc: &Service, name: &str, req: &pb::RolloutRequest) -> Result<pb::Ro
 }
 
 fn status(svc: &Service, name: &str) -> Result<pb::ModelStatus, ErrorCode> {
-    match raw::status(&svc, name, &[]).result {
+    match raw::status(svc, name, &[]).result {
         Some(pb::status_response::Result::Ok(s)) => Ok(s),
         Some(pb::status_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
         None => panic!("no result"),
@@ -113,7 +113,7 @@ fn status(svc: &Service, name: &str) -> Result<pb::ModelStatus, ErrorCode> {
 
 fn fit_rx(svc: &Arc<Service>, name: &str) -> raw::PendingFit {
     let req = pb::FitRequest { from_scratch: false }.encode_to_vec();
-    raw::fit(&svc, name, &req).unwrap()
+    raw::fit(svc, name, &req).unwrap()
 }
 
 fn fit_code(resp: &pb::FitResponse) -> Option<ErrorCode> {
@@ -128,7 +128,7 @@ fn fit(svc: &Arc<Service>, name: &str) -> pb::FitResponse {
 }
 
 fn list(svc: &Service) -> Vec<pb::ModelInfo> {
-    match raw::list(&svc, &[]).result {
+    match raw::list(svc, &[]).result {
         Some(pb::list_response::Result::Ok(l)) => l.models,
         other => panic!("{other:?}"),
     }

@@ -85,11 +85,11 @@ fn create(svc: &Service, name: &str) -> pb::CreateResponse {
         config_json: SMALL.into(),
         default_rule: None,
     };
-    raw::create(&svc, name, &req.encode_to_vec())
+    raw::create(svc, name, &req.encode_to_vec())
 }
 
 fn push_err(svc: &Service, name: &str, req: &pb::TransitionsRequest) -> Option<ErrorCode> {
-    match raw::transitions(&svc, name, &req.encode_to_vec()).result {
+    match raw::transitions(svc, name, &req.encode_to_vec()).result {
         Some(pb::transitions_response::Result::Error(e)) => Some(ErrorCode::try_from(e.code).unwrap()),
         Some(pb::transitions_response::Result::Ok(_)) => None,
         None => panic!("no result"),
@@ -97,14 +97,14 @@ fn push_err(svc: &Service, name: &str, req: &pb::TransitionsRequest) -> Option<E
 }
 
 fn push_ok(svc: &Service, name: &str, req: &pb::TransitionsRequest) -> pb::TransitionsResult {
-    match raw::transitions(&svc, name, &req.encode_to_vec()).result {
+    match raw::transitions(svc, name, &req.encode_to_vec()).result {
         Some(pb::transitions_response::Result::Ok(r)) => r,
         other => panic!("push failed: {other:?}"),
     }
 }
 
 fn rollout(svc: &Service, name: &str, req: &pb::RolloutRequest) -> (u64, Result<pb::RolloutResult, ErrorCode>) {
-    let resp = raw::rollout(&svc, name, &req.encode_to_vec());
+    let resp = raw::rollout(svc, name, &req.encode_to_vec());
     let r = match resp.result {
         Some(pb::rollout_response::Result::Ok(r)) => Ok(r),
         Some(pb::rollout_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
@@ -115,7 +115,7 @@ fn rollout(svc: &Service, name: &str, req: &pb::RolloutRequest) -> (u64, Result<
 
 fn fit(svc: &Arc<Service>, name: &str, from_scratch: bool) -> pb::FitResponse {
     let req = pb::FitRequest { from_scratch }.encode_to_vec();
-    match raw::fit(&svc, name, &req) {
+    match raw::fit(svc, name, &req) {
         Ok(rx) => rx.blocking_recv().unwrap(),
         Err(resp) => *resp,
     }
@@ -129,7 +129,7 @@ fn fit_err(resp: &pb::FitResponse) -> Option<ErrorCode> {
 }
 
 fn status(svc: &Service, name: &str) -> Result<pb::ModelStatus, ErrorCode> {
-    match raw::status(&svc, name, &[]).result {
+    match raw::status(svc, name, &[]).result {
         Some(pb::status_response::Result::Ok(s)) => Ok(s),
         Some(pb::status_response::Result::Error(e)) => Err(ErrorCode::try_from(e.code).unwrap()),
         None => panic!("no result"),
@@ -334,7 +334,7 @@ fn every_bad_input_gets_its_code_and_the_next_good_one_succeeds() {
 }
 
 fn fit_raw(svc: &Arc<Service>, name: &str, payload: &[u8]) -> pb::FitResponse {
-    match raw::fit(&svc, name, payload) {
+    match raw::fit(svc, name, payload) {
         Ok(rx) => rx.blocking_recv().unwrap(),
         Err(resp) => *resp,
     }
@@ -350,7 +350,7 @@ fn create_req_small() -> pb::CreateRequest {
 }
 
 fn create_err(svc: &Service, name: &str, req: &pb::CreateRequest) -> Option<ErrorCode> {
-    match raw::create(&svc, name, &req.encode_to_vec()).result {
+    match raw::create(svc, name, &req.encode_to_vec()).result {
         Some(pb::create_response::Result::Error(e)) => Some(ErrorCode::try_from(e.code).unwrap()),
         _ => None,
     }
