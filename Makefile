@@ -5,7 +5,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo model-demo test test-rust test-python lint bench bench-service bench-loop bench-learner bench-router bench-many-models quality results clean zenohd docker-deploy docker-lint
+.PHONY: setup build demo model-demo test test-rust test-python lint fuzz-build fuzz-smoke fuzz fuzz-seeds bench bench-service bench-loop bench-learner bench-router bench-many-models quality results clean zenohd docker-deploy docker-lint
 
 $(STAMP): requirements-dev.txt clients/requirements.txt clients/requirements-tasks.txt clients/pyproject.toml \
 		bench/pyproject.toml
@@ -55,12 +55,59 @@ lint: $(STAMP)
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
 	RUSTDOCFLAGS="-D warnings" $(CARGO) doc --workspace --no-deps
-	$(PY) -m ruff check tests bench clients
-	$(PY) -m ruff format --check tests bench clients
+	$(PY) -m ruff check tests bench clients fuzz
+	$(PY) -m ruff format --check tests bench clients fuzz
 	$(PY) -m mypy --config-file clients/pyproject.toml clients/hotgp
 
 test-rust:
 	$(CARGO) test --release --workspace
+	$(MAKE) fuzz-smoke
+
+# Coverage-guided fuzzing of every payload decoder and request validator (fuzz/, one
+# target each) with libFuzzer on stable Rust: libfuzzer-sys's driver plus the coverage
+# instrumentation cargo-fuzz would add with `--sanitizer none` (no -Z flag needs nightly).
+# --target keeps the instrumented artifacts apart from target/release (build scripts and
+# proc macros, built without RUSTFLAGS, are shared); debug assertions and overflow checks
+# are on, as in cargo-fuzz's default. Corpora grow in target/fuzz/corpus/<target> (the
+# committed seeds in fuzz/corpus/<target> are only read); crashes land in
+# target/fuzz/artifacts/<target>/.
+FUZZ_TARGETS := array rule model_config create transitions fit rollout status delete list
+FUZZ_TRIPLE := $(shell rustc -vV 2>/dev/null | sed -n 's/^host: //p')
+FUZZ_BIN := target/$(FUZZ_TRIPLE)/release
+FUZZ_RUSTFLAGS := -Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4 \
+	-Cllvm-args=-sanitizer-coverage-inline-8bit-counters -Cllvm-args=-sanitizer-coverage-pc-table \
+	-Cllvm-args=-sanitizer-coverage-trace-compares --cfg fuzzing -Cdebug-assertions -Coverflow-checks
+FUZZ_SECONDS ?= 3600
+FUZZ_SMOKE_SECONDS ?= 4
+# The fuzz service's data directory: tmpfs where there is one (every accepted push fsyncs).
+FUZZ_TMPDIR ?= $(if $(wildcard /dev/shm),/dev/shm,/tmp)
+fuzz-build:
+	RUSTFLAGS="$(FUZZ_RUSTFLAGS)" $(CARGO) build --release -p hotgp-fuzz --features libfuzzer \
+		--target $(FUZZ_TRIPLE) --bins
+
+# libFuzzer on target $(1) for $(2) seconds (one worker; -timeout: a single input past 10 s
+# is a finding too).
+define fuzz_one
+	mkdir -p target/fuzz/corpus/$(1) target/fuzz/artifacts/$(1)
+	@echo "fuzz $(1): $(2) s"; TMPDIR=$(FUZZ_TMPDIR) $(FUZZ_BIN)/$(1) -max_total_time=$(2) -timeout=10 \
+		-rss_limit_mb=4096 -print_final_stats=1 -artifact_prefix=target/fuzz/artifacts/$(1)/ \
+		target/fuzz/corpus/$(1) fuzz/corpus/$(1) >target/fuzz/$(1).log 2>&1; rc=$$?; \
+		grep -E '^stat::(number_of_executed_units|new_units_added|peak_rss_mb)|^(==|SUMMARY)|panicked' \
+		target/fuzz/$(1).log; exit $$rc
+
+endef
+
+# A few seconds per target (CI, from test-rust): the build plus every target on its seeds.
+fuzz-smoke: fuzz-build
+	$(foreach t,$(FUZZ_TARGETS),$(call fuzz_one,$(t),$(FUZZ_SMOKE_SECONDS)))
+
+# The long run: FUZZ_SECONDS split evenly over the targets, one after another.
+fuzz: fuzz-build
+	$(foreach t,$(FUZZ_TARGETS),$(call fuzz_one,$(t),$(shell echo $$(( $(FUZZ_SECONDS) / $(words $(FUZZ_TARGETS)) )))))
+
+# Re-encodes the seed corpus (fuzz/corpus/) from requests the Python client builds.
+fuzz-seeds: $(STAMP)
+	PYTHONPATH=clients $(PY) fuzz/seeds.py fuzz/corpus
 
 test-python: setup zenohd
 	HOTGP_TOOL=$(CURDIR)/target/release/hotgp-tool HOTGPD=$(CURDIR)/target/release/hotgpd \

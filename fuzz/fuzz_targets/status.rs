@@ -1,0 +1,4 @@
+//! Fuzz target: `hotgp_fuzz::status` (see its docs).
+#![no_main]
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| hotgp_fuzz::status(data));
