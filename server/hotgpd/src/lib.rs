@@ -25,6 +25,7 @@ pub mod model;
 pub mod modelconf;
 pub mod ownership;
 pub mod pb;
+pub mod raw;
 pub mod registry;
 pub mod report;
 pub mod rules;
