@@ -259,14 +259,14 @@ def _one_op(
             bad(st, op, f"shapes {r.next_states.shape}, {r.rewards.shape} for {n} x {d}")
     elif op == "status":
         status = client.status()
-        got = (status.model, status.state_dim, status.action_dim, status.num_transitions)
-        want = (st.name, d, m, st.rows)
-        if got != want or status.version != st.version or status.num_received != st.rows:
+        seen = (status.model, status.state_dim, status.action_dim, status.num_transitions)
+        expected = (st.name, d, m, st.rows)
+        if seen != expected or status.version != st.version or status.num_received != st.rows:
             bad(
                 st,
                 op,
-                f"(model, d, m, rows) {got} version {status.version} received "
-                f"{status.num_received}, expected {want} version {st.version}",
+                f"(model, d, m, rows) {seen} version {status.version} received "
+                f"{status.num_received}, expected {expected} version {st.version}",
             )
     elif op == "delete":
         removed = client.delete()

@@ -1,7 +1,7 @@
 //! Fits: queued per model, run on worker threads that hold one of the global fit slots.
 //!
 //! One fit per model runs at a time; requests arriving meanwhile are answered together by
-//! the next one ([`FitQueue`]). Over all models at most `max_concurrent_fits` run and at
+//! the next one ([`crate::fitqueue::FitQueue`]). Over all models at most `max_concurrent_fits` run and at
 //! most `max_queued_fits` models wait for a slot; past that a request is BUSY. A worker
 //! runs the fits of its model until no request waits, then those of the next model
 //! waiting for a slot, until none does. Each request is answered through its own oneshot

@@ -1,4 +1,4 @@
-//! One model as the server holds it: its definition ([`Meta`]), its counters ([`Stats`],
+//! One model as the server holds it: its definition ([`Meta`]), its counters (`Stats`,
 //! readable without loading it), and once loaded its data and the version rollouts are
 //! served from ([`Model`]).
 

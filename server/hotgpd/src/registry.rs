@@ -1,4 +1,4 @@
-//! The registry: every stored model has a [`Slot`] in a map behind a read-write lock,
+//! The registry: every stored model has a `Slot` in a map behind a read-write lock,
 //! made at start from the database's index alone. A model's data and weights are loaded
 //! by its first request and leave memory again after `idle_unload_secs` without one
 //! ([`Registry::unload_idle`]).
