@@ -111,16 +111,6 @@ impl Service {
     /// for fits without a thread: [`Service::fit`]).
     pub fn handle(&self, op: Op, name: &str, payload: &[u8]) -> Encoded {
         let (version, result) = match Request::decode(Some(op), payload, &self.limits) {
-            Ok(Request::Fit(req)) => match self.fit(name, &req) {
-                Ok(rx) => match rx.blocking_recv() {
-                    Ok(outcome) => (outcome.version, outcome.result.map(Reply::Fit)),
-                    Err(_) => (
-                        self.version_of(name),
-                        Err(ServiceError::internal("the fit worker went away")),
-                    ),
-                },
-                Err(e) => (self.version_of(name), Err(e)),
-            },
             Ok(req) => self.answer(name, req),
             Err(e) => (self.error_version(op, name), Err(e)),
         };
@@ -133,10 +123,10 @@ impl Service {
         self.encode(None, 0, result)
     }
 
-    /// A synchronous request answered, with the version its response carries: after a
+    /// A request answered, with the version its response carries: after a
     /// create, the created model's; after a push, the model's; a rollout's, the version
     /// that computed it; before a delete, the deleted one's; a status's, its own.
-    /// A fit is not synchronous: [`Service::fit`].
+    /// A fit blocks this thread until it is done.
     pub fn answer(&self, name: &str, req: Request) -> (u64, Result<Reply, ServiceError>) {
         match req {
             Request::Create(r) => {
@@ -167,10 +157,15 @@ impl Service {
                 (version, guarded("delete", || self.delete(name)).map(Reply::Delete))
             }
             Request::List => (0, Ok(Reply::List(self.list(&|_| true)))),
-            Request::Fit(_) => (
-                self.version_of(name),
-                Err(ServiceError::internal("a fit is answered through Service::fit")),
-            ),
+            // Waits on this thread for the fit (the server awaits it instead: Service::fit).
+            Request::Fit(r) => match self.fit(name, &r).map(|rx| rx.blocking_recv()) {
+                Ok(Ok(outcome)) => (outcome.version, outcome.result.map(Reply::Fit)),
+                Ok(Err(_)) => (
+                    self.version_of(name),
+                    Err(ServiceError::internal("the fit worker went away")),
+                ),
+                Err(e) => (self.version_of(name), Err(e)),
+            },
         }
     }
 
