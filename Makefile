@@ -5,7 +5,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo model-demo test test-rust test-python lint fuzz-build fuzz-smoke fuzz fuzz-seeds bench bench-service bench-loop bench-learner bench-router bench-many-models bench-soak quality results clean zenohd docker-deploy docker-lint
+.PHONY: setup build demo model-demo test test-rust test-python lint fuzz-build fuzz-build-full fuzz-smoke fuzz fuzz-seeds bench bench-service bench-loop bench-learner bench-router bench-many-models bench-soak quality results clean zenohd docker-deploy docker-lint
 
 $(STAMP): requirements-dev.txt clients/requirements.txt clients/requirements-tasks.txt clients/pyproject.toml \
 		bench/pyproject.toml
@@ -65,15 +65,18 @@ test-rust:
 
 # Coverage-guided fuzzing of every payload decoder and request validator (fuzz/, one
 # target each) with libFuzzer on stable Rust: libfuzzer-sys's driver plus the coverage
-# instrumentation cargo-fuzz would add with `--sanitizer none` (no -Z flag needs nightly).
-# --target keeps the instrumented artifacts apart from target/release (build scripts and
-# proc macros, built without RUSTFLAGS, are shared); debug assertions and overflow checks
-# are on, as in cargo-fuzz's default. Corpora grow in target/fuzz/corpus/<target> (the
-# committed seeds in fuzz/corpus/<target> are only read); crashes land in
-# target/fuzz/artifacts/<target>/.
+# instrumentation cargo-fuzz would add with `--sanitizer none` (no -Z flag needs nightly),
+# with debug assertions and overflow checks on, as in cargo-fuzz's default. Two builds:
+# - fuzz-build (the smoke run, in CI): instrumentation on the workspace crates only
+#   (fuzz/instrument-rustc as cargo's RUSTC_WORKSPACE_WRAPPER), so it reuses every
+#   dependency `make build` compiled: ~2 min instead of a second full build.
+# - fuzz-build-full (the long run): every crate instrumented, prost and serde_json
+#   included, as cargo-fuzz does; --target keeps those artifacts in target/<triple>/release
+#   (build scripts and proc macros, built without RUSTFLAGS, are shared).
+# Corpora grow in target/fuzz/corpus/<target> (the committed seeds in fuzz/corpus/<target>
+# are only read); crashes land in target/fuzz/artifacts/<target>/.
 FUZZ_TARGETS := array rule model_config create transitions fit rollout status delete list
 FUZZ_TRIPLE := $(shell rustc -vV 2>/dev/null | sed -n 's/^host: //p')
-FUZZ_BIN := target/$(FUZZ_TRIPLE)/release
 FUZZ_RUSTFLAGS := -Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4 \
 	-Cllvm-args=-sanitizer-coverage-inline-8bit-counters -Cllvm-args=-sanitizer-coverage-pc-table \
 	-Cllvm-args=-sanitizer-coverage-trace-compares --cfg fuzzing -Cdebug-assertions -Coverflow-checks
@@ -82,14 +85,18 @@ FUZZ_SMOKE_SECONDS ?= 4
 # The fuzz service's data directory: tmpfs where there is one (every accepted push fsyncs).
 FUZZ_TMPDIR ?= $(if $(wildcard /dev/shm),/dev/shm,/tmp)
 fuzz-build:
+	FUZZ_RUSTFLAGS="$(FUZZ_RUSTFLAGS)" RUSTC_WORKSPACE_WRAPPER=$(CURDIR)/fuzz/instrument-rustc \
+		$(CARGO) build --release -p hotgp-fuzz --features libfuzzer --bins
+
+fuzz-build-full:
 	RUSTFLAGS="$(FUZZ_RUSTFLAGS)" $(CARGO) build --release -p hotgp-fuzz --features libfuzzer \
 		--target $(FUZZ_TRIPLE) --bins
 
-# libFuzzer on target $(1) for $(2) seconds (one worker; -timeout: a single input past 10 s
-# is a finding too).
+# libFuzzer on target $(1) for $(2) seconds from the binaries in $(3) (one worker;
+# -timeout: a single input past 10 s is a finding too).
 define fuzz_one
 	mkdir -p target/fuzz/corpus/$(1) target/fuzz/artifacts/$(1)
-	@echo "fuzz $(1): $(2) s"; TMPDIR=$(FUZZ_TMPDIR) $(FUZZ_BIN)/$(1) -max_total_time=$(2) -timeout=10 \
+	@echo "fuzz $(1): $(2) s"; TMPDIR=$(FUZZ_TMPDIR) $(3)/$(1) -max_total_time=$(2) -timeout=10 \
 		-rss_limit_mb=4096 -print_final_stats=1 -artifact_prefix=target/fuzz/artifacts/$(1)/ \
 		target/fuzz/corpus/$(1) fuzz/corpus/$(1) >target/fuzz/$(1).log 2>&1; rc=$$?; \
 		grep -E '^stat::(number_of_executed_units|new_units_added|peak_rss_mb)|^(==|SUMMARY)|panicked' \
@@ -99,11 +106,11 @@ endef
 
 # A few seconds per target (CI, from test-rust): the build plus every target on its seeds.
 fuzz-smoke: fuzz-build
-	$(foreach t,$(FUZZ_TARGETS),$(call fuzz_one,$(t),$(FUZZ_SMOKE_SECONDS)))
+	$(foreach t,$(FUZZ_TARGETS),$(call fuzz_one,$(t),$(FUZZ_SMOKE_SECONDS),target/release))
 
 # The long run: FUZZ_SECONDS split evenly over the targets, one after another.
-fuzz: fuzz-build
-	$(foreach t,$(FUZZ_TARGETS),$(call fuzz_one,$(t),$(shell echo $$(( $(FUZZ_SECONDS) / $(words $(FUZZ_TARGETS)) )))))
+fuzz: fuzz-build-full
+	$(foreach t,$(FUZZ_TARGETS),$(call fuzz_one,$(t),$(shell echo $$(( $(FUZZ_SECONDS) / $(words $(FUZZ_TARGETS)) ))),target/$(FUZZ_TRIPLE)/release))
 
 # Re-encodes the seed corpus (fuzz/corpus/) from requests the Python client builds.
 fuzz-seeds: $(STAMP)
