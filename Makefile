@@ -5,7 +5,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed
 CARGO ?= cargo
 
-.PHONY: setup build demo model-demo test test-rust test-python lint fuzz-build fuzz-build-full fuzz-smoke fuzz fuzz-seeds bench bench-service bench-loop bench-learner bench-router bench-many-models bench-soak quality results clean zenohd docker-deploy docker-lint
+.PHONY: setup build demo model-demo test test-rust test-python lint fuzz-build fuzz-build-full fuzz-smoke fuzz fuzz-seeds bench bench-service bench-loop bench-learner bench-refit bench-router bench-many-models bench-soak quality results clean zenohd docker-deploy docker-lint
 
 $(STAMP): requirements-dev.txt clients/requirements.txt clients/requirements-tasks.txt clients/pyproject.toml \
 		bench/pyproject.toml
@@ -151,7 +151,13 @@ results: $(STAMP)
 bench-learner: setup
 	mkdir -p runs
 	$(PY) bench/learner_bench.py --out runs/bench_learner.json
-	$(PY) bench/learner_bench.py --loop --out runs/bench_learner_loop.json
+	$(PY) bench/learner_bench.py --loop --loop-steps 500 --loop-initial 500 --out runs/bench_learner_loop.json
+
+# Whether the model keeps up as the data grows: a warm refit plus its rollouts at 2.5k-25k
+# stored transitions, against the learner's time for the same real steps, side by side.
+bench-refit: setup
+	mkdir -p runs
+	$(PY) bench/refit_bench.py --out runs/bench_refit.json
 
 # Rollout throughput (1, 2, 4 workers) and latency through zenohd vs a direct connection.
 bench-router: setup zenohd

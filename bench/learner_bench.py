@@ -22,9 +22,8 @@
     threadpoolctl), measured in every round next to the learners.
 (c) ``--loop``: seconds per real step of the whole training loop through the CLI
     (``python -m hotgp train ... --set learner=...``) from each run's ``summary.json``, and
-    the SBX/SB3 ratio per method. Until hotgp.train builds its learner with
-    hotgp.learners.make_learner, ``learner=sbx`` still trains SB3; the script checks and
-    says so in its output.
+    the SBX/SB3 ratio per method. The script checks that hotgp.train builds its learner
+    with hotgp.learners.make_learner (so ``learner=sbx`` really trains SBX) and says so.
 
 Everything is reported as ratios between the two learners (and to the GEMM rate) measured
 side by side, never as absolute claims about other machines.

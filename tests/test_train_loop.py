@@ -282,9 +282,12 @@ def test_demo_runs_the_main_job_with_its_own_server(tmp_path: Path) -> None:
     rows = _rows(run / "metrics.csv")
     assert [int(r["step"]) for r in rows] == [0, 100, 200]
     assert (run / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
-    # The summary line reads the final return against the untrained policy's.
-    first = float(rows[0]["eval/return"])
-    assert f"return {first:.3f} at step 0" in proc.stdout, proc.stdout
+    # The summary line reads the final return against the untrained policy's, each with its
+    # 95% interval over the evaluation episodes.
+    first, first_se = float(rows[0]["eval/return"]), float(rows[0]["eval/return_se"])
+    last, last_se = float(rows[-1]["eval/return"]), float(rows[-1]["eval/return_se"])
+    assert f"return {first:.3f} ± {1.96 * first_se:.3f} at step 0" in proc.stdout, proc.stdout
+    assert f"final {last:.3f} ± {1.96 * last_se:.3f}" in proc.stdout, proc.stdout
     assert (run / "hotgpd-data" / "hotgpd.sqlite3").stat().st_size > 0
 
 

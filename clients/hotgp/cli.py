@@ -35,18 +35,15 @@ from hotgp.errors import HotGpError
 from hotgp.study import add_study_parser
 
 DEMO: dict[str, Any] = {
-    # A short budget that finishes well inside 15 minutes on 2 cores (measured: see README).
-    "task": "sparse-reacher",
+    # The main study's task and HOT-GP's defaults (5000 exploration steps, G = 20, 100k
+    # rollouts per refit every 250 steps), cut to 5000 real steps: ~8 min on 2 quiet cores
+    # with SBX, and far enough that the curve rises above the untrained policy on every
+    # seed tried (measured: see README).
+    "task": "sparse-reacher-c0.1",
     "method": "hot-gp",
     "overrides": {
-        "total_steps": 3000,
-        "initial_exploration_steps": 1000,
-        "refit_every": 250,
-        "rollouts_per_refit": 25_000,
-        "sac_updates_per_step": 10,
+        "total_steps": 5000,
         "eval_interval_steps": 500,
-        # 20 fixed starts: with 5, one lucky target moved the curve by a whole success.
-        "eval_episodes": 20,
     },
 }
 
@@ -252,9 +249,11 @@ def cmd_train(args: argparse.Namespace) -> int:
             result = train(cfg, opts, client, resume=resume)
         except CheckpointError as exc:
             raise CliError(f"{run_dir}: {exc}") from exc
+    # ± 1.96 standard errors over the evaluation episodes: a 95% interval of each mean.
     print(
-        f"{cfg.method} on {cfg.task}, seed {cfg.seed}: return {result.initial_return:.3f} at "
-        f"step 0, final {result.final_return:.3f} (best {result.best_return:.3f}, "
+        f"{cfg.method} on {cfg.task}, seed {cfg.seed}: return {result.initial_return:.3f} "
+        f"± {1.96 * result.initial_return_se:.3f} at step 0, final {result.final_return:.3f} "
+        f"± {1.96 * result.final_return_se:.3f} (best {result.best_return:.3f}, "
         f"success {result.final_success:.0%}) after "
         f"{result.real_steps} steps in {result.wall_seconds:.0f} s "
         f"({1e3 * result.seconds_per_real_step:.1f} ms/step), model v{result.model_version}; "

@@ -363,6 +363,10 @@ class RunResult:
     """Rows of real data the learner's updates sampled."""
     sac_rows_imagined: int = 0
     """Rows of imagined data the learner's updates sampled."""
+    initial_return_se: float = 0.0
+    """Standard error of ``initial_return`` over the evaluation episodes."""
+    final_return_se: float = 0.0
+    """Standard error of ``final_return`` over the evaluation episodes."""
 
 
 class CheckpointError(RuntimeError):
@@ -836,6 +840,8 @@ class Trainer:
             final_return=float(returns[-1]),
             best_return=float(max(returns)),
             final_success=float(self.log.rows[-1]["eval/success"]),
+            initial_return_se=float(self.log.rows[0]["eval/return_se"]),
+            final_return_se=float(self.log.rows[-1]["eval/return_se"]),
             real_steps=c.total_steps,
             wall_seconds=wall,
             # Evaluation episodes are not part of the loop's cost.
@@ -966,6 +972,8 @@ def train_ppo(cfg: TrainConfig, opts: RunOptions) -> RunResult:
         final_return=float(returns[-1]),
         best_return=float(max(returns)),
         final_success=float(log.rows[-1]["eval/success"]),
+        initial_return_se=float(log.rows[0]["eval/return_se"]),
+        final_return_se=float(log.rows[-1]["eval/return_se"]),
         real_steps=cfg.total_steps,
         wall_seconds=wall,
         seconds_per_real_step=(wall - timings.evaluation) / max(cfg.total_steps, 1),
