@@ -118,8 +118,10 @@ def make_learner(cfg: TrainConfig, env: gym.Env) -> Learner:
 
 
 def xla_cpu_flags(threads: int) -> str:
-    """``XLA_FLAGS`` that cap JAX's CPU work at ``threads`` threads (set before importing
-    jax; 1 turns Eigen's multithreading off, which is what makes JAX single-threaded)."""
+    """``XLA_FLAGS`` that cap XLA's CPU compute at ``threads`` threads (set before importing
+    jax; 1 turns Eigen's multithreading off). The cap covers XLA's compute pool only: an SBX
+    learner with ``threads=1`` was measured keeping 1.5–1.7 cores busy, the rest being
+    JAX's and Python's own threads (``docs/benchmarks.md``)."""
     if threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
     if threads == 1:
