@@ -324,6 +324,26 @@ seeds = [0, 1, 2, 3]
     assert "s3 (partial, at 100)" in (out / "report.md").read_text()
 
 
+def test_runs_table_names_each_runs_server_build() -> None:
+    from hotgp.report import RunData
+
+    def run(model_kind: str | None, build: str | None, resumed: list[str]) -> RunData:
+        config = {
+            "train": {"model_kind": model_kind},
+            "provenance": {"commit": "a" * 40, "dirty": False, "server_build": build},
+            "resumes": [{"commit": "a" * 40, "server_build": b} for b in resumed],
+        }
+        return RunData("t", "m", 0, "finished", config=config)
+
+    build = "0.1.0 " + "b" * 40
+    assert run("gp", build, []).server_build == "b" * 10
+    assert run("gp", build, [build, "0.1.0 " + "c" * 40 + "-dirty"]).server_build == (
+        "b" * 10 + "→" + "c" * 10 + "-dirty"
+    )
+    assert run("gp", None, []).server_build == "?"  # a model-based run that recorded none
+    assert run(None, None, []).server_build == "none"  # model-free: it talks to no server
+
+
 # ---- the real thing --------------------------------------------------------------------
 
 

@@ -117,8 +117,12 @@ class RunData:
 
     @property
     def server_build(self) -> str:
-        """The hotgpd build(s) it ran against (``?`` where unrecorded)."""
+        """The hotgpd build(s) it ran against (``?`` where unrecorded, ``none`` for a
+        model-free run, which talks to no server)."""
         config = self.config or {}
+        train = config.get("train", {})
+        if "model_kind" in train and train["model_kind"] is None:
+            return "none"
         builds = [config.get("provenance", {}).get("server_build")]
         builds += [entry.get("server_build") for entry in config.get("resumes", [])]
         out: list[str] = []
@@ -673,9 +677,17 @@ def write_report(study: Study, places: Places) -> str:
         f"Spec: `{spec}`. Regenerate: `hotgp study {spec} --report`.",
         "",
         f"Runs: {len(runs)} ({', '.join(f'{v} {k}' for k, v in states.items())}). "
-        "Commits: " + (", ".join(f"`{c}` ({n} runs)" for c, n in commits.items()) or "none") + ". "
+        "Commits: "
+        + (
+            ", ".join(f"`{c}` ({n} run{'' if n == 1 else 's'})" for c, n in commits.items())
+            or "none"
+        )
+        + ". "
         "Server builds: "
-        + (", ".join(f"`{b}` ({n} runs)" for b, n in builds.items()) or "none")
+        + (
+            ", ".join(f"`{b}` ({n} run{'' if n == 1 else 's'})" for b, n in builds.items())
+            or "none"
+        )
         + ".",
     ]
     returns = returns_table(grouped, study.budgets)
