@@ -6,20 +6,7 @@ use crate::{ModelError, PartialPrediction, Prediction};
 /// Shape, finiteness and variance checks shared by all rules.
 pub(crate) fn validate_prediction(pred: &Prediction) -> Result<(), ModelError> {
     let (n, t) = (pred.n, pred.t);
-    if t == 0 {
-        return Err(ModelError::Dimension {
-            what: "prediction outputs",
-            expected: 1,
-            got: 0,
-        });
-    }
-    if pred.mean.len() != n * t {
-        return Err(ModelError::Dimension {
-            what: "prediction mean",
-            expected: n * t,
-            got: pred.mean.len(),
-        });
-    }
+    check_mean(n, t, &pred.mean)?;
     if pred.cov.len() != n * t * t {
         return Err(ModelError::Dimension {
             what: "prediction covariance",
@@ -27,49 +14,14 @@ pub(crate) fn validate_prediction(pred: &Prediction) -> Result<(), ModelError> {
             got: pred.cov.len(),
         });
     }
-    ensure_finite(&pred.mean, "prediction mean")?;
     ensure_finite(&pred.cov, "prediction covariance")?;
-    let r = t - 1;
-    for i in 0..n {
-        let c = pred.cov_of(i);
-        let srr = c[r * t + r];
-        if srr <= 0.0 {
-            return Err(ModelError::InvalidParameter {
-                name: "prediction covariance",
-                reason: format!("reward variance at point {i} is {srr:e}; it must be > 0"),
-            });
-        }
-        for j in 0..r {
-            let v = c[j * t + j];
-            if v < 0.0 {
-                return Err(ModelError::InvalidParameter {
-                    name: "prediction covariance",
-                    reason: format!("variance of state output {j} at point {i} is {v:e} < 0"),
-                });
-            }
-        }
-    }
-    Ok(())
+    check_variances(n, t, |i, j| pred.cov_of(i)[j * t + j])
 }
 
 /// The checks of [`validate_prediction`] on a partial prediction.
 pub(crate) fn validate_partial(pred: &PartialPrediction, needs_cov: bool) -> Result<(), ModelError> {
     let (n, t) = (pred.n, pred.t);
-    if t == 0 {
-        return Err(ModelError::Dimension {
-            what: "prediction outputs",
-            expected: 1,
-            got: 0,
-        });
-    }
-    if pred.mean.len() != n * t {
-        return Err(ModelError::Dimension {
-            what: "prediction mean",
-            expected: n * t,
-            got: pred.mean.len(),
-        });
-    }
-    ensure_finite(&pred.mean, "prediction mean")?;
+    check_mean(n, t, &pred.mean)?;
     if !needs_cov {
         return Ok(());
     }
@@ -86,22 +38,44 @@ pub(crate) fn validate_partial(pred: &PartialPrediction, needs_cov: bool) -> Res
         }
         ensure_finite(v, what)?;
     }
+    check_variances(n, t, |i, j| pred.var[i * t + j])
+}
+
+/// At least one output, an `n × t` mean, every value finite.
+fn check_mean(n: usize, t: usize, mean: &[f64]) -> Result<(), ModelError> {
+    if t == 0 {
+        return Err(ModelError::Dimension {
+            what: "prediction outputs",
+            expected: 1,
+            got: 0,
+        });
+    }
+    if mean.len() != n * t {
+        return Err(ModelError::Dimension {
+            what: "prediction mean",
+            expected: n * t,
+            got: mean.len(),
+        });
+    }
+    ensure_finite(mean, "prediction mean")
+}
+
+/// A positive reward variance (the last output, which every rule divides by) and
+/// non-negative state variances at every point; `var(i, j)` is output `j`'s at point `i`.
+fn check_variances(n: usize, t: usize, var: impl Fn(usize, usize) -> f64) -> Result<(), ModelError> {
     let r = t - 1;
     for i in 0..n {
-        let srr = pred.var[i * t + r];
+        let srr = var(i, r);
         if srr <= 0.0 {
             return Err(ModelError::InvalidParameter {
                 name: "prediction covariance",
                 reason: format!("reward variance at point {i} is {srr:e}; it must be > 0"),
             });
         }
-        if let Some(j) = (0..r).find(|&j| pred.var[i * t + j] < 0.0) {
+        if let Some((j, v)) = (0..r).map(|j| (j, var(i, j))).find(|&(_, v)| v < 0.0) {
             return Err(ModelError::InvalidParameter {
                 name: "prediction covariance",
-                reason: format!(
-                    "variance of state output {j} at point {i} is {:e} < 0",
-                    pred.var[i * t + j]
-                ),
+                reason: format!("variance of state output {j} at point {i} is {v:e} < 0"),
             });
         }
     }
