@@ -138,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         ):
             client.create(obs_dim, act_dim, _model_config(cfg))
             pushed = 0
+            params, bs = rule_params(cfg, 0), cfg.rollout_batch_size
 
             def push_to(n: int) -> None:
                 nonlocal pushed
@@ -153,12 +154,9 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.perf_counter()
                 report = client.fit()
                 t1 = time.perf_counter()
-                params = rule_params(cfg, 0)
-                bs = cfg.rollout_batch_size
                 for _ in range(rollout_requests_per_refit(cfg)):
                     idx = rng.integers(0, pushed, bs)
-                    a = rng.uniform(-1, 1, (bs, act_dim))
-                    client.rollout(data["s"][idx], a, cfg.rule, **params)
+                    client.rollout(data["s"][idx], data["a"][idx], cfg.rule, **params)
                 t2 = time.perf_counter()
                 steps_per_s = learner.stop()
                 learner_s = step * cfg.sac_updates_per_step / steps_per_s
