@@ -54,7 +54,7 @@ lint: $(STAMP)
 		{ echo "expected Rust $(RUST_VERSION) (rust-toolchain.toml), got: $$($(CARGO) --version)" >&2; exit 1; }
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
-	RUSTDOCFLAGS="-D warnings" $(CARGO) doc --workspace --no-deps
+	RUSTDOCFLAGS="-D warnings" $(CARGO) doc --release --workspace --no-deps
 	$(PY) -m ruff check tests bench clients fuzz
 	$(PY) -m ruff format --check tests bench clients fuzz
 	$(PY) -m mypy --config-file clients/pyproject.toml clients/hotgp bench/hotgp_bench
