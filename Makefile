@@ -119,7 +119,7 @@ fuzz-seeds: $(STAMP)
 test-python: setup zenohd
 	HOTGP_TOOL=$(CURDIR)/target/release/hotgp-tool HOTGPD=$(CURDIR)/target/release/hotgpd \
 		ZENOHD=$${ZENOHD:-$(ZENOHD)} \
-		$(PY) -m pytest -q tests
+		$(PY) -m pytest -q --durations=15 tests
 
 test: setup lint test-rust test-python
 
