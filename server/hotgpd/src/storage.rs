@@ -21,8 +21,9 @@
 //!   are replaced, they are never served again.
 //!
 //! Version 1 databases (no `uid`, `evicted`, `last_used_unix`) and version 2 ones (no
-//! `crc`) are migrated in place at open; rows written before version 3 have a NULL `crc`
-//! and are not checked.
+//! `crc`) are migrated in place at open, in one transaction each; the migration to version
+//! 3 computes the CRCs of the rows already there (damage they held before it goes
+//! unnoticed; a row it cannot read keeps a NULL `crc` and is not checked).
 //!
 //! Damage. SQLite notices a damaged page of its tree when a read crosses it, but not
 //! changed bytes inside a blob: the CRCs catch those. A model's data is therefore read
@@ -178,7 +179,7 @@ impl Store {
     pub fn open(dir: &Path) -> anyhow::Result<Self> {
         std::fs::create_dir_all(dir)?;
         let path = dir.join(DB_FILE);
-        let conn = Connection::open(&path)?;
+        let mut conn = Connection::open(&path)?;
         // WAL: readers never block the writer; FULL: fsync the WAL on every commit, which
         // is what makes an ack mean "durable".
         let mode: String = conn.pragma_update_and_check(None, "journal_mode", "WAL", |r| r.get(0))?;
@@ -235,14 +236,24 @@ impl Store {
             )?;
         }
         if version < 3 {
-            // Version 2: the CRCs (NULL for the rows already there: not checked).
-            conn.execute_batch(
-                "BEGIN;
-                 ALTER TABLE batches ADD COLUMN crc INTEGER;
-                 ALTER TABLE snapshots ADD COLUMN crc INTEGER;
-                 PRAGMA user_version = 3;
-                 COMMIT;",
+            // Version 2: the CRCs, computed for the rows already there in the same
+            // transaction, so that they are checked from now on too.
+            let tx = conn.transaction()?;
+            tx.execute_batch(
+                "ALTER TABLE batches ADD COLUMN crc INTEGER;
+                 ALTER TABLE snapshots ADD COLUMN crc INTEGER;",
             )?;
+            let (batches, snapshots, unreadable) = backfill_crcs(&tx)?;
+            tx.pragma_update(None, "user_version", SCHEMA_VERSION)?;
+            tx.commit()?;
+            if batches + snapshots + unreadable > 0 {
+                tracing::info!(
+                    batches,
+                    snapshots,
+                    unreadable,
+                    "schema 3: CRCs computed for the rows written before it"
+                );
+            }
         }
         let reader = Connection::open_with_flags(
             &path,
@@ -629,6 +640,60 @@ pub fn batch_crc(b: &BatchRow) -> i64 {
     i64::from(h.finalize())
 }
 
+/// Computes the CRC of every batch and snapshot row whose `crc` is NULL (the rows of a
+/// database written before schema 3). A row that cannot be read keeps its NULL and is
+/// counted, so a damaged page does not stop the migration. Returns (batches, snapshots,
+/// unreadable).
+fn backfill_crcs(tx: &Transaction<'_>) -> rusqlite::Result<(u64, u64, u64)> {
+    let (mut batches, mut snapshots, mut unreadable) = (0, 0, 0);
+    let ids = tx
+        .prepare("SELECT id FROM batches WHERE crc IS NULL ORDER BY id")?
+        .query_map([], |r| r.get::<_, i64>(0))?
+        .collect::<rusqlite::Result<Vec<_>>>()?;
+    let mut read = tx.prepare("SELECT rows, states, actions, next_states, rewards FROM batches WHERE id = ?1")?;
+    let mut write = tx.prepare("UPDATE batches SET crc = ?1 WHERE id = ?2")?;
+    for id in ids {
+        let row = read.query_row([id], |r| {
+            Ok(BatchRow {
+                rows: to_usize(r.get(0)?)?,
+                states: r.get(1)?,
+                actions: r.get(2)?,
+                next_states: r.get(3)?,
+                rewards: r.get(4)?,
+            })
+        });
+        match row {
+            Ok(b) => {
+                write.execute(params![batch_crc(&b), id])?;
+                batches += 1;
+            }
+            Err(e) => {
+                tracing::warn!(batch = id, error = %e, "unreadable while computing its CRC; left unchecked");
+                unreadable += 1;
+            }
+        }
+    }
+    let models = tx
+        .prepare("SELECT model FROM snapshots WHERE crc IS NULL")?
+        .query_map([], |r| r.get::<_, String>(0))?
+        .collect::<rusqlite::Result<Vec<_>>>()?;
+    let mut read = tx.prepare("SELECT version, bytes FROM snapshots WHERE model = ?1")?;
+    let mut write = tx.prepare("UPDATE snapshots SET crc = ?1 WHERE model = ?2")?;
+    for model in models {
+        match read.query_row([&model], |r| Ok((r.get::<_, i64>(0)?, r.get::<_, Vec<u8>>(1)?))) {
+            Ok((version, bytes)) => {
+                write.execute(params![snapshot_crc(to_u64(version), &bytes), model])?;
+                snapshots += 1;
+            }
+            Err(e) => {
+                tracing::warn!(%model, error = %e, "snapshot unreadable while computing its CRC; left unchecked");
+                unreadable += 1;
+            }
+        }
+    }
+    Ok((batches, snapshots, unreadable))
+}
+
 /// CRC-32 (IEEE) of a snapshot: its version (u64 LE), then its bytes.
 pub fn snapshot_crc(version: u64, bytes: &[u8]) -> i64 {
     let mut h = crc32fast::Hasher::new();
@@ -947,5 +1012,86 @@ mod tests {
         assert_eq!((index[0].row.uid, index[0].last_used_unix), (0, 12.5));
         s.append_batch("old", 0, None, &batch(2, 0), None).unwrap();
         assert_eq!(s.load("old", 0).unwrap().batches.len(), 1);
+    }
+
+    #[test]
+    fn a_version_2_database_gets_crcs_for_its_rows_and_they_catch_later_damage() {
+        let dir = tempfile::tempdir().unwrap();
+        let b = batch(3, 7);
+        {
+            let conn = Connection::open(dir.path().join(DB_FILE)).unwrap();
+            conn.execute_batch(
+                "CREATE TABLE models(name TEXT PRIMARY KEY, state_dim INTEGER NOT NULL,
+                     action_dim INTEGER NOT NULL, config_json TEXT NOT NULL,
+                     default_rule BLOB NOT NULL, created_unix REAL NOT NULL,
+                     uid INTEGER NOT NULL DEFAULT 0, evicted INTEGER NOT NULL DEFAULT 0,
+                     last_used_unix REAL NOT NULL DEFAULT 0);
+                 CREATE TABLE batches(id INTEGER PRIMARY KEY AUTOINCREMENT,
+                     model TEXT NOT NULL REFERENCES models(name), rows INTEGER NOT NULL,
+                     states BLOB NOT NULL, actions BLOB NOT NULL, next_states BLOB NOT NULL,
+                     rewards BLOB NOT NULL);
+                 CREATE INDEX batches_by_model ON batches(model, id);
+                 CREATE TABLE snapshots(model TEXT PRIMARY KEY REFERENCES models(name),
+                     version INTEGER NOT NULL, bytes BLOB NOT NULL, written_unix REAL NOT NULL);
+                 INSERT INTO models VALUES ('old', 2, 1, '{}', x'', 1.0, 5, 0, 1.0);
+                 INSERT INTO snapshots VALUES ('old', 4, x'0102030405', 1.0);
+                 PRAGMA user_version = 2;",
+            )
+            .unwrap();
+            for _ in 0..2 {
+                conn.execute(
+                    "INSERT INTO batches(model, rows, states, actions, next_states, rewards)
+                     VALUES ('old', 3, ?1, ?2, ?3, ?4)",
+                    params![b.states, b.actions, b.next_states, b.rewards],
+                )
+                .unwrap();
+            }
+        }
+        let s = Store::open(dir.path()).unwrap();
+        {
+            let conn = s.conn();
+            let version: i64 = conn.pragma_query_value(None, "user_version", |r| r.get(0)).unwrap();
+            assert_eq!(version, SCHEMA_VERSION);
+            let crcs: Vec<Option<i64>> = conn
+                .prepare("SELECT crc FROM batches ORDER BY id")
+                .unwrap()
+                .query_map([], |r| r.get(0))
+                .unwrap()
+                .collect::<rusqlite::Result<_>>()
+                .unwrap();
+            assert_eq!(crcs, vec![Some(batch_crc(&b)); 2]);
+            let snap: Option<i64> = conn.query_row("SELECT crc FROM snapshots", [], |r| r.get(0)).unwrap();
+            assert_eq!(snap, Some(snapshot_crc(4, &[1, 2, 3, 4, 5])));
+        }
+        let intact = s.load("old", 5).unwrap();
+        assert_eq!(
+            (intact.batches, intact.snapshot),
+            (vec![b.clone(); 2], Some((4, vec![1, 2, 3, 4, 5])))
+        );
+        // One changed byte in an old row is now caught, as in a row written after the migration.
+        {
+            let conn = s.conn();
+            let mut states = b.states.clone();
+            states[0] ^= 1;
+            conn.execute("UPDATE batches SET states = ?1 WHERE id = 2", [states])
+                .unwrap();
+            conn.execute("UPDATE snapshots SET bytes = x'0102030406'", []).unwrap();
+        }
+        let damaged = s.load("old", 5).unwrap();
+        assert_eq!(
+            (
+                damaged.batches.len(),
+                damaged.lost_batches,
+                damaged.lost_rows,
+                damaged.lost_snapshot
+            ),
+            (1, 1, 3, 4),
+            "{:?}",
+            damaged.problems
+        );
+        drop(s);
+        // A second open migrates nothing and keeps the CRCs.
+        let s = Store::open(dir.path()).unwrap();
+        assert_eq!(s.load("old", 5).unwrap().lost_batches, 1);
     }
 }
