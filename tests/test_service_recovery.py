@@ -293,6 +293,10 @@ def test_damaged_database_page_costs_only_its_batch(
         status = client.status()
         assert status.num_transitions == 2900, status.num_transitions
         assert "batch" in status.recovery, status.recovery
+        # The listing says the same of every model it loaded, without loading the others.
+        listed = {m.model: m for m in client.list_models()}
+        assert listed["many"].recovery == status.recovery
+        assert listed["other"].recovery == ""
         assert status.version == 1, "the snapshot is on other pages"
         assert client.rollout(*PROBE, "mean").version == 1
         # It keeps working: a push and a fit on what is left.

@@ -426,6 +426,9 @@ def cmd_models_list(args: argparse.Namespace) -> int:
             f"{_human_bytes(m.bytes):>10s} {'yes' if m.loaded else 'no'}"
         )
     print(f"{len(models)} models, {_human_bytes(sum(m.bytes for m in models))}")
+    for m in models:
+        if m.recovery:
+            print(f"{m.model}: restored with damage: {m.recovery}")
     return 0
 
 

@@ -109,6 +109,9 @@ class ModelInfo:
     """In the server's memory now (False: unloaded while idle, loaded on its next request)."""
     num_evicted: int
     num_received: int
+    recovery: str = ""
+    """What its last load since the server started could not restore ("" when everything
+    was, or when it has not been loaded since); :attr:`Status.recovery` says the same."""
 
     @classmethod
     def from_proto(cls, msg: pb.ModelInfo) -> ModelInfo:
@@ -125,6 +128,7 @@ class ModelInfo:
             loaded=msg.loaded,
             num_evicted=msg.num_evicted,
             num_received=msg.num_received,
+            recovery=msg.recovery,
         )
 
 

@@ -377,7 +377,7 @@ class ListRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("model", "state_dim", "action_dim", "num_transitions", "version", "created_unix", "last_used_unix", "bytes", "loaded", "num_evicted", "num_received")
+    __slots__ = ("model", "state_dim", "action_dim", "num_transitions", "version", "created_unix", "last_used_unix", "bytes", "loaded", "num_evicted", "num_received", "recovery")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     STATE_DIM_FIELD_NUMBER: _ClassVar[int]
     ACTION_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -389,6 +389,7 @@ class ModelInfo(_message.Message):
     LOADED_FIELD_NUMBER: _ClassVar[int]
     NUM_EVICTED_FIELD_NUMBER: _ClassVar[int]
     NUM_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    RECOVERY_FIELD_NUMBER: _ClassVar[int]
     model: str
     state_dim: int
     action_dim: int
@@ -400,7 +401,8 @@ class ModelInfo(_message.Message):
     loaded: bool
     num_evicted: int
     num_received: int
-    def __init__(self, model: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., num_transitions: _Optional[int] = ..., version: _Optional[int] = ..., created_unix: _Optional[float] = ..., last_used_unix: _Optional[float] = ..., bytes: _Optional[int] = ..., loaded: _Optional[bool] = ..., num_evicted: _Optional[int] = ..., num_received: _Optional[int] = ...) -> None: ...
+    recovery: str
+    def __init__(self, model: _Optional[str] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., num_transitions: _Optional[int] = ..., version: _Optional[int] = ..., created_unix: _Optional[float] = ..., last_used_unix: _Optional[float] = ..., bytes: _Optional[int] = ..., loaded: _Optional[bool] = ..., num_evicted: _Optional[int] = ..., num_received: _Optional[int] = ..., recovery: _Optional[str] = ...) -> None: ...
 
 class ModelList(_message.Message):
     __slots__ = ("models",)

@@ -188,6 +188,8 @@ pub(crate) struct Stats {
     pub(crate) live: AtomicBool,
     /// Deleted: a fit still holding the model must not run.
     pub(crate) deleted: AtomicBool,
+    /// The recovery note of its last load (for the listing, which does not load it).
+    pub(crate) recovery: Mutex<String>,
 }
 
 impl Stats {
@@ -197,6 +199,10 @@ impl Stats {
 
     pub(crate) fn last_used(&self) -> f64 {
         f64::from_bits(self.last_used.load(Ordering::Relaxed))
+    }
+
+    pub(crate) fn recovery(&self) -> String {
+        lock(&self.recovery).clone()
     }
 }
 

@@ -58,6 +58,7 @@ impl Slot {
             loaded: s.loaded.load(Ordering::Relaxed),
             num_evicted: evicted,
             num_received: rows + evicted,
+            recovery: s.recovery(),
         }
     }
 }
@@ -308,6 +309,7 @@ impl Registry {
             seconds = started.elapsed().as_secs_f64(),
             "loaded"
         );
+        *lock(&slot.stats.recovery) = recovery.note.clone();
         let mut model = Model::new(Arc::clone(&slot.meta), Arc::clone(&slot.stats), hot, data);
         model.recovery = recovery;
         Ok(model)
