@@ -542,21 +542,9 @@ impl Store {
             .prepare("SELECT id FROM batches INDEXED BY batches_by_model WHERE model = ?1 ORDER BY id")?
             .query_map([model], |r| r.get::<_, i64>(0))?
             .collect::<rusqlite::Result<Vec<_>>>()?;
-        let mut stmt =
-            conn.prepare("SELECT rows, states, actions, next_states, rewards, crc FROM batches WHERE id = ?1")?;
+        let mut stmt = conn.prepare(&format!("SELECT {BATCH_COLUMNS}, crc FROM batches WHERE id = ?1"))?;
         for id in ids {
-            let read = stmt.query_row([id], |r| {
-                Ok((
-                    BatchRow {
-                        rows: to_usize(r.get(0)?)?,
-                        states: r.get(1)?,
-                        actions: r.get(2)?,
-                        next_states: r.get(3)?,
-                        rewards: r.get(4)?,
-                    },
-                    r.get::<_, Option<i64>>(5)?,
-                ))
-            });
+            let read = stmt.query_row([id], |r| Ok((batch_from_row(r)?, r.get::<_, Option<i64>>(5)?)));
             match read {
                 Ok((batch, crc)) if crc.is_none_or(|c| c == batch_crc(&batch)) => out.batches.push(batch),
                 Ok((batch, _)) => {
@@ -645,53 +633,57 @@ pub fn batch_crc(b: &BatchRow) -> i64 {
 /// counted, so a damaged page does not stop the migration. Returns (batches, snapshots,
 /// unreadable).
 fn backfill_crcs(tx: &Transaction<'_>) -> rusqlite::Result<(u64, u64, u64)> {
-    let (mut batches, mut snapshots, mut unreadable) = (0, 0, 0);
-    let ids = tx
-        .prepare("SELECT id FROM batches WHERE crc IS NULL ORDER BY id")?
-        .query_map([], |r| r.get::<_, i64>(0))?
+    let (batches, bad_batches) = fill_null_crcs(tx, "batches", "id", BATCH_COLUMNS, |r| {
+        Ok(batch_crc(&batch_from_row(r)?))
+    })?;
+    let (snapshots, bad_snapshots) = fill_null_crcs(tx, "snapshots", "model", "version, bytes", |r| {
+        Ok(snapshot_crc(to_u64(r.get(0)?), &r.get::<_, Vec<u8>>(1)?))
+    })?;
+    Ok((batches, snapshots, bad_batches + bad_snapshots))
+}
+
+/// Sets `crc` to `crc_of` of `columns` for each row of `table` whose `crc` is NULL, one
+/// row (by `key`) at a time. Returns (filled, unreadable).
+fn fill_null_crcs(
+    tx: &Transaction<'_>,
+    table: &str,
+    key: &str,
+    columns: &str,
+    crc_of: impl Fn(&rusqlite::Row<'_>) -> rusqlite::Result<i64>,
+) -> rusqlite::Result<(u64, u64)> {
+    let keys = tx
+        .prepare(&format!("SELECT {key} FROM {table} WHERE crc IS NULL"))?
+        .query_map([], |r| r.get::<_, rusqlite::types::Value>(0))?
         .collect::<rusqlite::Result<Vec<_>>>()?;
-    let mut read = tx.prepare("SELECT rows, states, actions, next_states, rewards FROM batches WHERE id = ?1")?;
-    let mut write = tx.prepare("UPDATE batches SET crc = ?1 WHERE id = ?2")?;
-    for id in ids {
-        let row = read.query_row([id], |r| {
-            Ok(BatchRow {
-                rows: to_usize(r.get(0)?)?,
-                states: r.get(1)?,
-                actions: r.get(2)?,
-                next_states: r.get(3)?,
-                rewards: r.get(4)?,
-            })
-        });
-        match row {
-            Ok(b) => {
-                write.execute(params![batch_crc(&b), id])?;
-                batches += 1;
+    let mut read = tx.prepare(&format!("SELECT {columns} FROM {table} WHERE {key} = ?1"))?;
+    let mut write = tx.prepare(&format!("UPDATE {table} SET crc = ?1 WHERE {key} = ?2"))?;
+    let (mut filled, mut unreadable) = (0, 0);
+    for k in keys {
+        match read.query_row([&k], &crc_of) {
+            Ok(crc) => {
+                write.execute(params![crc, k])?;
+                filled += 1;
             }
             Err(e) => {
-                tracing::warn!(batch = id, error = %e, "unreadable while computing its CRC; left unchecked");
+                tracing::warn!(table, key = ?k, error = %e, "unreadable while computing its CRC; left unchecked");
                 unreadable += 1;
             }
         }
     }
-    let models = tx
-        .prepare("SELECT model FROM snapshots WHERE crc IS NULL")?
-        .query_map([], |r| r.get::<_, String>(0))?
-        .collect::<rusqlite::Result<Vec<_>>>()?;
-    let mut read = tx.prepare("SELECT version, bytes FROM snapshots WHERE model = ?1")?;
-    let mut write = tx.prepare("UPDATE snapshots SET crc = ?1 WHERE model = ?2")?;
-    for model in models {
-        match read.query_row([&model], |r| Ok((r.get::<_, i64>(0)?, r.get::<_, Vec<u8>>(1)?))) {
-            Ok((version, bytes)) => {
-                write.execute(params![snapshot_crc(to_u64(version), &bytes), model])?;
-                snapshots += 1;
-            }
-            Err(e) => {
-                tracing::warn!(%model, error = %e, "snapshot unreadable while computing its CRC; left unchecked");
-                unreadable += 1;
-            }
-        }
-    }
-    Ok((batches, snapshots, unreadable))
+    Ok((filled, unreadable))
+}
+
+/// The columns [`batch_from_row`] reads, in its order.
+const BATCH_COLUMNS: &str = "rows, states, actions, next_states, rewards";
+
+fn batch_from_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<BatchRow> {
+    Ok(BatchRow {
+        rows: to_usize(r.get(0)?)?,
+        states: r.get(1)?,
+        actions: r.get(2)?,
+        next_states: r.get(3)?,
+        rewards: r.get(4)?,
+    })
 }
 
 /// CRC-32 (IEEE) of a snapshot: its version (u64 LE), then its bytes.
@@ -752,17 +744,9 @@ fn evict_oldest(tx: &Transaction<'_>, model: &str, e: Eviction) -> Result<(), St
         } else {
             // Cut the front `left` rows off the oldest survivor and write its new CRC.
             let mut b = tx.query_row(
-                "SELECT rows, states, actions, next_states, rewards FROM batches WHERE id = ?1",
+                &format!("SELECT {BATCH_COLUMNS} FROM batches WHERE id = ?1"),
                 [id],
-                |r| {
-                    Ok(BatchRow {
-                        rows: to_usize(r.get(0)?)?,
-                        states: r.get(1)?,
-                        actions: r.get(2)?,
-                        next_states: r.get(3)?,
-                        rewards: r.get(4)?,
-                    })
-                },
+                batch_from_row,
             )?;
             let cut = |v: &mut Vec<u8>, width: usize| {
                 v.drain(..(left * width).min(v.len()));
