@@ -188,7 +188,8 @@ pub(crate) struct Stats {
     pub(crate) live: AtomicBool,
     /// Deleted: a fit still holding the model must not run.
     pub(crate) deleted: AtomicBool,
-    /// The recovery note of its last load (for the listing, which does not load it).
+    /// What its last load could not restore, one problem after another ("" when nothing
+    /// was lost): for the status, and for the listing, which does not load the model.
     pub(crate) recovery: Mutex<String>,
 }
 
@@ -219,27 +220,25 @@ pub struct Model {
     pub(crate) recovery: Recovery,
 }
 
-/// What a model's load found damaged (see `storage`'s module docs), shown in its status.
+/// What a model's load found damaged (see `storage`'s module docs) beyond its note, which
+/// is in [`Stats::recovery`] (the listing reads it there too).
 #[derive(Clone, Debug, Default)]
 pub(crate) struct Recovery {
-    /// One line per problem, for the status and the log.
-    pub(crate) note: String,
     /// The version of a stored snapshot that could not be restored (0: none). The model
     /// is served unfitted until its next fit, which is version `lost_version + 1`.
     pub(crate) lost_version: u64,
 }
 
 impl Recovery {
-    /// The note for a status served from `version`.
-    fn status_note(&self, version: u64) -> String {
+    /// The load's `note` as a status served from `version` shows it.
+    fn status_note(&self, note: String, version: u64) -> String {
         if version < self.lost_version {
             format!(
-                "{}; serving unfitted until the next fit, which will be version {}",
-                self.note,
+                "{note}; serving unfitted until the next fit, which will be version {}",
                 self.lost_version + 1
             )
         } else {
-            self.note.clone()
+            note
         }
     }
 }
@@ -327,7 +326,7 @@ impl Model {
             num_evicted: evicted,
             num_received: rows + evicted,
             server_build: crate::BUILD.to_string(),
-            recovery: self.recovery.status_note(current.version()),
+            recovery: self.recovery.status_note(self.stats.recovery(), current.version()),
             acknowledged_version: current.version().max(self.recovery.lost_version),
         }
     }

@@ -286,20 +286,15 @@ impl Registry {
                 Err(e) => problems.push(format!("stored batch {i} is malformed ({e})")),
             }
         }
-        let mut recovery = Recovery {
-            note: String::new(),
-            lost_version,
-        };
+        let note = problems.join("; ");
         if !problems.is_empty() {
-            recovery.note = problems.join("; ");
             tracing::error!(
                 model = %meta.name,
                 transitions = data.rows,
                 lost_batches = stored.lost_batches,
                 lost_rows_known = stored.lost_rows,
                 lost_version,
-                "restored with damage: {}",
-                recovery.note
+                "restored with damage: {note}"
             );
         }
         tracing::info!(
@@ -309,9 +304,9 @@ impl Registry {
             seconds = started.elapsed().as_secs_f64(),
             "loaded"
         );
-        *lock(&slot.stats.recovery) = recovery.note.clone();
+        *lock(&slot.stats.recovery) = note;
         let mut model = Model::new(Arc::clone(&slot.meta), Arc::clone(&slot.stats), hot, data);
-        model.recovery = recovery;
+        model.recovery = Recovery { lost_version };
         Ok(model)
     }
 
