@@ -169,6 +169,146 @@ model_set = { gp = { mixer = "identity" } }
     }
 
 
+BORROW_HOME = """
+name = "home"
+[defaults]
+total_steps = 200
+[[grid]]
+tasks = ["sparse-reacher"]
+methods = ["hot-gp", "sac"]
+seeds = [0, 1]
+"""
+
+
+def _borrowing(tmp_path: Path, grid: str, defaults: str = "total_steps = 200") -> Path:
+    """A study ``abl`` beside ``home.toml`` whose first grid is ``grid``."""
+    (tmp_path / "home.toml").write_text(BORROW_HOME)
+    path = tmp_path / "abl.toml"
+    path.write_text(
+        f"""
+name = "abl"
+budgets = [100]
+[defaults]
+{defaults}
+[[grid]]
+{grid}
+[[grid]]
+tasks = ["sparse-reacher"]
+methods = ["hot-gp"]
+seeds = [0, 1]
+variant = "qlo05"
+set = {{ q_lo_end = 0.5 }}
+"""
+    )
+    return path
+
+
+def test_a_grid_borrows_the_same_runs_from_another_study(tmp_path: Path) -> None:
+    study = load_study(_borrowing(tmp_path, _from('"home.toml"', seeds="[0, 1]")))
+    borrowed = [r for r in study.runs if r.home]
+    assert [r.run_id for r in borrowed] == [
+        "sparse-reacher/hot-gp/seed0",
+        "sparse-reacher/hot-gp/seed1",
+    ]
+    assert {r.home for r in borrowed} == {"home"} and [h.name for h in study.homes] == ["home"]
+    assert [r.label for r in study.own_runs] == ["hot-gp-qlo05", "hot-gp-qlo05"]
+    # Its files are where the home study keeps them: beside this study's given folders.
+    places = Places.of(study, tmp_path / "s" / "abl", tmp_path / "r" / "abl", tmp_path / "d")
+    assert places.run_dir(borrowed[0]) == tmp_path / "s" / "home" / "runs" / borrowed[0].run_id
+    assert places.result_dir(borrowed[1]) == tmp_path / "r" / "home" / borrowed[1].run_id
+    assert places.run_dir(study.own_runs[0]).is_relative_to(tmp_path / "s" / "abl")
+    # Without given folders: the home study's own defaults (results beside its spec).
+    default = Places.of(study)
+    assert default.result_dir(borrowed[0]) == tmp_path / "results" / "home" / borrowed[0].run_id
+
+
+def _from(source: str, seeds: str = "[0]", extra: str = "") -> str:
+    return f'from = {source}\ntasks = ["sparse-reacher"]\nmethods = ["hot-gp"]\nseeds = {seeds}\n{extra}'
+
+
+@pytest.mark.parametrize(
+    ("grid", "defaults", "message"),
+    [
+        # the same run id, but another budget: named key by key
+        (
+            _from('"home.toml"'),
+            "total_steps = 300",
+            "configured differently in home: train.total_steps: 300 here, 200 there",
+        ),
+        # a model override the home study does not make
+        (
+            _from('"home.toml"', extra='model_set = { gp = { mixer = "identity" } }'),
+            "total_steps = 200",
+            "model.gp: {'mixer': 'identity'} here, None there",
+        ),
+        (
+            _from('"home.toml"', seeds="[7]"),
+            "total_steps = 200",
+            "home (home.toml) has no run sparse-reacher/hot-gp/seed7 to borrow",
+        ),
+        (
+            _from('"abl.toml"'),
+            "total_steps = 200",
+            "makes a loop of borrowing studies (abl.toml -> abl.toml)",
+        ),
+        (_from('"nowhere.toml"'), "total_steps = 200", "cannot read the spec"),
+        (_from("3"), "total_steps = 200", "'from' must be the path of another study's spec"),
+    ],
+)
+def test_borrowing_what_the_other_study_does_not_make_is_refused(
+    tmp_path: Path, grid: str, defaults: str, message: str
+) -> None:
+    with pytest.raises(SpecError) as err:
+        load_study(_borrowing(tmp_path, grid, defaults))
+    assert message in str(err.value)
+
+
+def test_borrowed_runs_are_never_started_and_their_results_are_reported(tmp_path: Path) -> None:
+    spec = _borrowing(tmp_path, _from('"home.toml"', seeds="[0, 1]"))
+    study = load_study(spec)
+    places = Places.of(
+        study, tmp_path / "study" / "abl", tmp_path / "results" / "abl", tmp_path / "report"
+    )
+    # The home study finished seed 0 (committed), seed 1 not yet.
+    home_seed0 = next(r for r in study.runs if r.home and r.seed == 0)
+    _fake_run(places.result_dir(home_seed0), [0.0, 7.0], True, seconds_per_real_step=0.01)
+    fake = tmp_path / "fake_train.py"
+    fake.write_text(FAKE_TRAIN)
+    launch = Launch(endpoint="tcp/127.0.0.1:1", train_prefix=(sys.executable, str(fake)))
+    log = tmp_path / "progress.txt"
+    with log.open("w") as stream:
+        outcome = run_study(study, places, launch, jobs=1, stream=stream)
+    assert sorted(outcome.finished) == [
+        "sparse-reacher/hot-gp-qlo05/seed0",
+        "sparse-reacher/hot-gp-qlo05/seed1",
+    ]
+    assert outcome.borrowed == ["sparse-reacher/hot-gp/seed1"]
+    assert not (tmp_path / "study" / "home").exists(), "a borrowed run was started"
+    text = log.read_text()
+    assert "2 runs borrowed from home, 1 finished there" in text and "home.toml" in text
+
+    proc = _cli(
+        "study",
+        str(spec),
+        "--study-dir",
+        str(tmp_path / "study" / "abl"),
+        "--results-dir",
+        str(tmp_path / "results" / "abl"),
+        "--report-dir",
+        str(tmp_path / "report"),
+        "--report",
+    )
+    assert proc.returncode == 0, proc.stderr
+    with (tmp_path / "report" / "returns.csv").open() as f:
+        rows = {r["method"]: r for r in csv.DictReader(f) if r["budget"] == "100"}
+    assert rows["hot-gp"]["n"] == "1" and float(rows["hot-gp"]["return_iqm"]) == 7.0
+    assert rows["hot-gp"]["not_included"] == "s1 (not started)"
+    assert rows["hot-gp-qlo05"]["n"] == "2"
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "Borrowed: 2 runs from study `home`" in report
+    assert "results/home/sparse-reacher/hot-gp/seed0" in report
+
+
 # ---- commands for a scheduler ----------------------------------------------------------
 
 

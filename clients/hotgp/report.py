@@ -235,6 +235,11 @@ def collect(study: Study, places: Places) -> list[RunData]:
             found[key] = _further(found[key], run) if key in found else run
     for spec_run in study.runs:
         key = (spec_run.task, spec_run.label, spec_run.seed)
+        if spec_run.home:  # borrowed: read where the study that runs it keeps it
+            for path in (places.run_dir(spec_run), places.result_dir(spec_run)):
+                if path.is_dir():
+                    run = read_run(path, *key)
+                    found[key] = _further(found[key], run) if key in found else run
         if key not in found:
             found[key] = RunData(*key, state="not started")
     order = {r.label: i for i, r in reversed(list(enumerate(study.runs)))}
@@ -690,6 +695,13 @@ def write_report(study: Study, places: Places) -> str:
         )
         + ".",
     ]
+    for home in study.homes:
+        n = sum(r.home == home.name for r in study.runs)
+        note = (
+            f"Borrowed: {n} run{'' if n == 1 else 's'} from study `{home.name}`, which runs "
+            "them with the same configuration (their files are that study's)."
+        )
+        parts += ["", note]
     returns = returns_table(grouped, study.budgets)
     runtime = runtime_table(grouped)
     for task, by_label in grouped.items():

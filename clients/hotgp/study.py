@@ -24,9 +24,23 @@ A spec (TOML) names the study and lists one or more grids::
     set = { q_lo_end = 0.5 }              # ... and its own overrides (win over defaults)
     model_set = { gp = { mixer = "identity" } }
 
+    [[grid]]                              # runs borrowed from another study:
+    from = "sparse-reacher-main.toml"     # that spec (a path beside this one) runs them
+    tasks = ["sparse-reacher-c0.1"]
+    methods = ["hot-gp"]
+    seeds = [0, 1, 2, 3, 4]
+
 Everything is checked before anything starts: unknown keys anywhere in the spec, unknown
 tasks, methods or config keys (each run's config is resolved as ``hotgp train`` would
 resolve it), values of the wrong type, and two grids that produce the same run.
+
+Borrowed runs. A grid with ``from`` names runs that another study already makes with the
+same configuration, so that two studies which share an arm (an ablation's reference arm
+and the main study's method) do not train it twice. Each of its runs must exist in that
+study under the same id with the same resolved train and model config, else the spec is
+refused with the difference. Such a run belongs to the other study: this one never starts
+it, and reads its results from where that study keeps them (its folders, or, when this
+study's folders are given, the folders beside them named after it).
 
 Layout. Run ``<task>/<method>[-<variant>]/seed<S>`` lives in
 ``<study_dir>/runs/<task>/<method>[-<variant>]/seed<S>`` (``study_dir`` defaults to
@@ -49,6 +63,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import fnmatch
 import itertools
 import json
@@ -68,7 +83,7 @@ from typing import IO, Any, TextIO
 SPEC_KEYS = frozenset(
     {"name", "description", "jobs", "budgets", "defaults", "model_defaults", "grid"}
 )
-GRID_KEYS = frozenset({"tasks", "methods", "seeds", "variant", "set", "model_set"})
+GRID_KEYS = frozenset({"tasks", "methods", "seeds", "variant", "set", "model_set", "from"})
 RESERVED_SETS = frozenset({"task", "method", "seed"})
 """Config keys a spec may not set: the grid's axes give them."""
 NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -106,6 +121,10 @@ class Run:
     exploration_steps: int
     """Real steps before the first evaluation (its step 0)."""
     model_based: bool
+    home: str | None = None
+    """The study that runs it, when this one borrows it (a grid's ``from``)."""
+    resolved: str = field(default="", compare=False, repr=False)
+    """The resolved train and model config (canonical JSON), to match borrowed runs."""
 
     @property
     def label(self) -> str:
@@ -132,6 +151,13 @@ class Study:
     runs: tuple[Run, ...]
     jobs: int = 2
     budgets: tuple[int, ...] | None = None
+    homes: tuple[Study, ...] = ()
+    """The studies whose runs this one borrows."""
+
+    @property
+    def own_runs(self) -> tuple[Run, ...]:
+        """The runs this study starts itself (not the borrowed ones)."""
+        return tuple(r for r in self.runs if r.home is None)
 
 
 # ---- the spec --------------------------------------------------------------------------
@@ -180,8 +206,11 @@ def _int_list(value: Any) -> bool:
     )
 
 
-def load_study(path: str | Path) -> Study:
-    """Read and validate a spec; :class:`SpecError` lists every problem it finds."""
+def load_study(path: str | Path, _within: tuple[Path, ...] = ()) -> Study:
+    """Read and validate a spec; :class:`SpecError` lists every problem it finds.
+
+    ``_within``: the specs that borrow from this one, outermost first (to refuse a loop).
+    """
     from hotgp.cli import CliError, parse_model_sets
     from hotgp.config import METHODS, TASK_HYPERPARAMS, resolve
 
@@ -232,6 +261,7 @@ def load_study(path: str | Path) -> Study:
     errors += [f"[defaults]: {e}" for e in default_errors]
     runs: list[Run] = []
     seen: dict[str, str] = {}
+    homes: dict[Path, Study] = {}
     for index, grid in enumerate(grids, 1):
         where = f"[[grid]] #{index}" + (
             f" (variant {grid['variant']!r})" if "variant" in grid else ""
@@ -254,12 +284,22 @@ def load_study(path: str | Path) -> Study:
                 ),
                 (isinstance(sets, dict), "'set' must be a table"),
                 (isinstance(model_set, dict), "'model_set' must be a table"),
+                (
+                    grid.get("from") is None or isinstance(grid["from"], str),
+                    "'from' must be the path of another study's spec",
+                ),
             )
             if not ok
         ]
         if bad:
             errors += [f"{where}: {msg}" for msg in bad]
             continue
+        home: Study | None = None
+        if "from" in grid:
+            home, home_error = _home_study(path, grid["from"], _within, homes)
+            if home_error:
+                errors.append(f"{where}: {home_error}")
+                continue
         if len(set(seeds)) != len(seeds):
             errors.append(f"{where}: 'seeds' lists a seed twice: {seeds}")
         reserved = sorted(RESERVED_SETS & set(sets))
@@ -303,7 +343,18 @@ def load_study(path: str | Path) -> Study:
                 real_steps=cfg.initial_exploration_steps + cfg.total_steps,
                 exploration_steps=cfg.initial_exploration_steps,
                 model_based=cfg.model_kind is not None,
+                resolved=json.dumps(
+                    {"train": dataclasses.asdict(cfg), "model": parse_model_sets(model_items)},
+                    sort_keys=True,
+                    default=str,
+                ),
             )
+            if home is not None:
+                borrowed, why = _borrow(run, home)
+                if why:
+                    errors.append(f"{where}: {why}")
+                    continue
+                run = borrowed
             if run.run_id in seen:
                 errors.append(f"{where}: run {run.run_id} is also made by {seen[run.run_id]}")
                 continue
@@ -321,7 +372,49 @@ def load_study(path: str | Path) -> Study:
         runs=tuple(runs),
         jobs=jobs,
         budgets=tuple(sorted(set(budgets))) if budgets else None,
+        homes=tuple(homes.values()),
     )
+
+
+def _home_study(
+    spec: Path, source: str, within: tuple[Path, ...], homes: dict[Path, Study]
+) -> tuple[Study | None, str | None]:
+    """The study a grid's ``from`` names (relative to ``spec``), or why it cannot be used."""
+    home_path = (spec.parent / source).resolve()
+    if home_path in homes:
+        return homes[home_path], None
+    chain = (*within, spec.resolve())
+    if home_path in chain:
+        loop = " -> ".join(p.name for p in (*chain, home_path))
+        return None, f"'from' = {source!r} makes a loop of borrowing studies ({loop})"
+    try:
+        home = load_study(home_path, chain)
+    except SpecError as exc:
+        return None, f"'from' = {source!r}: {exc}"
+    if any(r.home for r in home.runs):
+        return (
+            None,
+            f"'from' = {source!r} borrows runs itself; borrow from the study that runs them",
+        )
+    homes[home_path] = home
+    return home, None
+
+
+def _borrow(run: Run, home: Study) -> tuple[Run, str | None]:
+    """``run`` as borrowed from ``home``, or why ``home`` does not make it the same way."""
+    theirs = next((r for r in home.runs if r.run_id == run.run_id), None)
+    if theirs is None:
+        return run, f"{home.name} ({home.path.name}) has no run {run.run_id} to borrow"
+    if theirs.resolved != run.resolved:
+        mine, other = json.loads(run.resolved), json.loads(theirs.resolved)
+        diff = [
+            f"{part}.{key}: {mine[part].get(key)!r} here, {other[part].get(key)!r} there"
+            for part in ("train", "model")
+            for key in sorted(set(mine[part]) | set(other[part]))
+            if mine[part].get(key) != other[part].get(key)
+        ]
+        return run, f"{run.run_id} is configured differently in {home.name}: " + "; ".join(diff)
+    return dataclasses.replace(theirs, home=home.name), None
 
 
 def _typed_sets(table: Mapping[str, Any]) -> tuple[dict[str, tuple[str, Any]], list[str]]:
@@ -368,6 +461,8 @@ class Places:
     study_dir: Path
     results_dir: Path
     report_dir: Path
+    homes: Mapping[str, Places] = field(default_factory=dict)
+    """The places of the studies whose runs this one borrows, by study name."""
 
     @classmethod
     def of(
@@ -378,26 +473,49 @@ class Places:
         report_dir: str | Path | None = None,
     ) -> Places:
         """Given folders, else: ``runs/studies/<name>`` and ``docs/results/<name>`` in the
-        repository, ``results/<name>`` beside the spec."""
+        repository, ``results/<name>`` beside the spec. A borrowed-from study's folders are
+        its own defaults, or, where this study's are given, the ones beside them."""
         root = repo_root(study.path.parent)
-        return cls(
+        mine = cls(
             study_dir=Path(study_dir or root / "runs" / "studies" / study.name).resolve(),
             results_dir=Path(results_dir or study.path.parent / "results" / study.name).resolve(),
             report_dir=Path(report_dir or root / "docs" / "results" / study.name).resolve(),
         )
 
+        def beside(given: str | Path | None, folder: Path, name: str) -> Path | None:
+            return folder.parent / name if given else None
+
+        homes = {
+            h.name: Places.of(
+                h,
+                beside(study_dir, mine.study_dir, h.name),
+                beside(results_dir, mine.results_dir, h.name),
+                beside(report_dir, mine.report_dir, h.name),
+            )
+            for h in study.homes
+        }
+        return dataclasses.replace(mine, homes=homes)
+
+    def _owner(self, run: Run) -> Places:
+        return self.homes[run.home] if run.home else self
+
     def run_dir(self, run: Run) -> Path:
         """The run's working directory (checkpoints, logs, TensorBoard)."""
-        return self.study_dir / "runs" / run.run_id
+        return self._owner(run).study_dir / "runs" / run.run_id
 
     def result_dir(self, run: Run) -> Path:
         """Where the run's small files are committed."""
-        return self.results_dir / run.run_id
+        return self._owner(run).results_dir / run.run_id
 
 
 def is_finished(run_dir: Path) -> bool:
     """A run is finished once ``hotgp train`` has written its ``summary.json``."""
     return (run_dir / "summary.json").is_file()
+
+
+def _finished_anywhere(run: Run, places: Places) -> bool:
+    """Finished where it runs or in the committed results (another machine ran it)."""
+    return is_finished(places.run_dir(run)) or is_finished(places.result_dir(run))
 
 
 def _matches(run: Run, patterns: Sequence[str]) -> bool:
@@ -575,6 +693,8 @@ class Outcome:
     interrupted: list[str] = field(default_factory=list)
     """Run ids stopped by an interrupt (they resume next time)."""
     not_started: list[str] = field(default_factory=list)
+    borrowed: list[str] = field(default_factory=list)
+    """Run ids borrowed from another study that has not finished them (it runs them)."""
 
 
 class _Stop(Exception):
@@ -776,7 +896,7 @@ def run_study(
 
     ``server`` is a context manager yielding the endpoint (None: use ``launch.endpoint``).
     """
-    selected = [r for r in study.runs if _matches(r, only)]
+    selected = [r for r in study.own_runs if _matches(r, only)]
     outcome = Outcome()
     outcome.skipped = [r.run_id for r in selected if is_finished(places.run_dir(r))]
     todo = [r for r in selected if not is_finished(places.run_dir(r))]
@@ -786,6 +906,18 @@ def run_study(
         f"{len(todo)} to run, {jobs} at a time) in {places.study_dir / 'runs'}",
         file=stream,
     )
+    borrowed = [r for r in study.runs if r.home and _matches(r, only)]
+    outcome.borrowed = [r.run_id for r in borrowed if not _finished_anywhere(r, places)]
+    for home in study.homes:
+        mine = [r for r in borrowed if r.home == home.name]
+        pending = [r.run_id for r in mine if r.run_id in outcome.borrowed]
+        if mine:
+            print(
+                f"study {study.name}: {len(mine)} runs borrowed from {home.name}, "
+                f"{len(mine) - len(pending)} finished there"
+                + (f"; `hotgp study {home.path}` runs the others" if pending else ""),
+                file=stream,
+            )
     if todo:
         serving = server if server is not None else _nullserver(launch.endpoint)
         with _sigterm_stops(), serving as endpoint:
@@ -812,6 +944,8 @@ def _print_outcome(outcome: Outcome, stream: TextIO) -> None:
         parts.append(f"{len(outcome.interrupted)} stopped (they resume next time)")
     if outcome.not_started:
         parts.append(f"{len(outcome.not_started)} not started")
+    if outcome.borrowed:
+        parts.append(f"{len(outcome.borrowed)} borrowed and not finished by their study")
     print("study: " + ", ".join(parts) + f", {len(outcome.failed)} failed", file=stream)
     for run_id, code, log in outcome.failed:
         print(f"  failed: {run_id} (exit {code}); log: {log}", file=stream)
@@ -834,8 +968,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         torch_threads=args.torch_threads,
         nice=args.nice,
     )
-    selected = [r for r in study.runs if _matches(r, args.only)]
-    if args.only and not selected:
+    selected = [r for r in study.own_runs if _matches(r, args.only)]
+    if args.only and not any(_matches(r, args.only) for r in study.runs):
         raise CliError(f"--only {args.only} matches none of the runs, e.g. {study.runs[0].run_id}")
     if args.print_commands:
         todo = [r for r in selected if not is_finished(places.run_dir(r))]
@@ -853,6 +987,20 @@ def cmd_study(args: argparse.Namespace) -> int:
             "its run and skips it once finished",
             file=sys.stderr,
         )
+        for home in study.homes:
+            pending = [
+                r
+                for r in study.runs
+                if r.home == home.name
+                and _matches(r, args.only)
+                and not _finished_anywhere(r, places)
+            ]
+            if pending:
+                print(
+                    f"study: {len(pending)} unfinished runs are borrowed from {home.name}; "
+                    f"`hotgp study {home.path} --print-commands` lists them",
+                    file=sys.stderr,
+                )
         return 0
     if args.report:
         return _report(study, places)
