@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hotgp.study import Launch, Places, SpecError, load_study, run_study
 
@@ -462,6 +463,38 @@ seeds = [0, 1, 2, 3]
     assert runtime["hot-gp"]["n"] == "3" and runtime["sac"]["n"] == "2"
     assert "| sparse-reacher | hot-gp | 200 (final) | 3 |" in proc.stdout
     assert "s3 (partial, at 100)" in (out / "report.md").read_text()
+
+
+def test_model_reward_figure_aligns_seeds_by_the_requested_step(tmp_path: Path) -> None:
+    from hotgp.report import curve, plot_model_rewards, read_run
+
+    header = "step,refit,model/requested_at_step,model/imagined_reward_mean,model/real_reward_mean"
+    # Two seeds whose refits were asked for at the same steps but arrived at different ones;
+    # the last row of seed 1 was caught mid-write.
+    rows = {
+        0: ["0,0,0,0.1,0.0", "300,1,250,0.3,0.5", "610,2,500,0.5,0.7"],
+        1: ["0,0,0,0.2,0.1", "420,1,250,0.1,0.2", "560,2,500,0.9,0.4", "800,3,7"],
+    }
+    runs = []
+    for seed, lines in rows.items():
+        path = tmp_path / f"seed{seed}"
+        _fake_run(path, [0.0, 1.0], True)
+        (path / "refits.csv").write_text("\n".join([header, *lines]) + "\n")
+        runs.append(read_run(path, "sparse-reacher", "hot-gp", seed))
+    steps, mean, low, high, n = curve(runs, "imagined_reward")
+    assert steps.tolist() == [0, 250, 500] and n.tolist() == [2, 2, 2]
+    assert mean == pytest.approx([0.15, 0.2, 0.7])
+    assert np.all(low <= mean) and np.all(mean <= high) and high[2] - low[2] > 0.3
+    steps, mean, *_ = curve(runs, "real_reward")
+    assert mean == pytest.approx([0.05, 0.35, 0.55])
+
+    figure = tmp_path / "model.png"
+    assert plot_model_rewards({"hot-gp": runs}, figure, "t")
+    assert figure.read_bytes()[:4] == b"\x89PNG"
+    model_free = read_run(tmp_path / "seed0", "sparse-reacher", "sac", 0)
+    model_free.refit_steps = np.zeros(0, dtype=np.int64)
+    assert not plot_model_rewards({"sac": [model_free]}, tmp_path / "none.png", "t")
+    assert not (tmp_path / "none.png").exists()
 
 
 def test_runs_table_names_each_runs_server_build() -> None:

@@ -10,6 +10,9 @@ mid-study and on a machine that only has the committed files. It writes into
   exploration. A curve goes on as far as any of its seeds has data; where fewer seeds than
   the method has hold a point, the line is dashed and labelled with its ``n``, and the
   legend says how many seeds the method has and names those not finished.
+* ``model-reward-<task>.png``: per model-based method, the mean reward of each refit's
+  imagined transitions (with its bootstrap band over seeds) beside the mean reward of the
+  real steps since the refit before: what the learner is shown, optimism included.
 * ``returns.md``/``.csv``: return and success at fixed budgets (the spec's ``budgets``,
   else the largest step every finished run of the task has, and each run's final
   evaluation). Per method: the seeds counted, their mean, and the interquartile mean with
@@ -69,6 +72,12 @@ class RunData:
     successes: np.ndarray = field(default_factory=lambda: np.zeros(0))
     summary: dict[str, Any] | None = None
     config: dict[str, Any] | None = None
+    refit_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """Steps of the model refits (``refits.csv``; none for a model-free run)."""
+    imagined_reward: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Mean reward of each refit's imagined transitions."""
+    real_reward: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Mean reward of the real steps pushed with each refit (those since the last one)."""
 
     @property
     def last_step(self) -> int | None:
@@ -182,6 +191,33 @@ def read_metrics(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return steps, returns, successes
 
 
+def read_refits(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(requested steps, imagined reward mean, real reward mean) per refit; rows
+    that do not parse are dropped, a missing file gives empty arrays."""
+    try:
+        text = path.read_text()
+    except OSError:
+        text = ""
+    rows: dict[int, tuple[float, float]] = {}
+    for row in csv.DictReader(io.StringIO(text)):
+        try:
+            # The step the refit was asked for (every refit_every steps, the same for every
+            # seed), not the one its model arrived at (which depends on the fit's speed).
+            step = int(float(row.get("model/requested_at_step") or row["step"]))
+            rows[step] = (
+                float(row["model/imagined_reward_mean"]),
+                float(row["model/real_reward_mean"]),
+            )
+        except (KeyError, TypeError, ValueError):
+            continue
+    steps = np.array(sorted(rows), dtype=np.int64)
+    return (
+        steps,
+        np.array([rows[s][0] for s in steps], dtype=float),
+        np.array([rows[s][1] for s in steps], dtype=float),
+    )
+
+
 def read_run(path: Path, task: str, label: str, seed: int) -> RunData:
     """One run directory (a live one or its committed copy)."""
     summary = _json(path / "summary.json")
@@ -193,6 +229,7 @@ def read_run(path: Path, task: str, label: str, seed: int) -> RunData:
     else:
         state = "partial"
     steps, returns, successes = read_metrics(path / "metrics.csv")
+    refit_steps, imagined, real = read_refits(path / "refits.csv")
     return RunData(
         task=task,
         label=label,
@@ -204,6 +241,9 @@ def read_run(path: Path, task: str, label: str, seed: int) -> RunData:
         successes=successes,
         summary=summary,
         config=_json(path / "config.json"),
+        refit_steps=refit_steps,
+        imagined_reward=imagined,
+        real_reward=real,
     )
 
 
@@ -323,12 +363,24 @@ def _iqm_interval(values: np.ndarray) -> tuple[float, float, float]:
 
 def curve(runs: Sequence[RunData], metric: str) -> tuple[np.ndarray, ...]:
     """(steps, mean, low, high, n) over the runs' evaluations at each step any run has;
-    the interval is the 95% percentile bootstrap of the mean (NaN where n < 2)."""
-    steps = np.array(sorted({int(s) for r in runs for s in r.steps}), dtype=np.int64)
+    the interval is the 95% percentile bootstrap of the mean (NaN where n < 2).
+
+    ``metric``: ``return`` or ``success`` (evaluations), ``imagined_reward`` or
+    ``real_reward`` (refits)."""
+
+    def series(r: RunData) -> tuple[np.ndarray, np.ndarray]:
+        return {
+            "return": (r.steps, r.returns),
+            "success": (r.steps, r.successes),
+            "imagined_reward": (r.refit_steps, r.imagined_reward),
+            "real_reward": (r.refit_steps, r.real_reward),
+        }[metric]
+
+    steps = np.array(sorted({int(s) for r in runs for s in series(r)[0]}), dtype=np.int64)
     values = np.full((len(runs), len(steps)), np.nan)
     for i, run in enumerate(runs):
-        column = run.returns if metric == "return" else run.successes
-        values[i, np.searchsorted(steps, run.steps)] = column
+        at, column = series(run)
+        values[i, np.searchsorted(steps, at)] = column
     n = np.sum(np.isfinite(values), axis=0)
     mean = np.array([np.mean(v[np.isfinite(v)]) if k else np.nan for v, k in zip(values.T, n)])
     low, high = np.full(len(steps), np.nan), np.full(len(steps), np.nan)
@@ -403,6 +455,47 @@ def plot_task(task: str, by_label: Mapping[str, Sequence[RunData]], path: Path, 
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_model_rewards(by_label: Mapping[str, Sequence[RunData]], path: Path, title: str) -> bool:
+    """Per model-based method, the mean reward of its imagined transitions at each refit
+    (solid, with the 95% bootstrap band over seeds) and of the real steps since the refit
+    before (dotted): how much reward the learner is shown, optimism included. Returns
+    False (and draws nothing) when no run has refits."""
+    with_refits = {lb: [r for r in rs if len(r.refit_steps)] for lb, rs in by_label.items()}
+    if not any(with_refits.values()):
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (label, runs) in enumerate(with_refits.items()):  # same colours as the curves
+        if not runs:
+            continue
+        color = colors[i % len(colors)]
+        steps, mean, low, high, n = curve(runs, "imagined_reward")
+        ax.plot(steps, mean, color=color, lw=1.8, label=f"{label}: imagined (n={len(runs)})")
+        ax.fill_between(steps, low, high, where=n >= 2, color=color, alpha=0.18, lw=0)
+        steps, mean, _, _, _ = curve(runs, "real_reward")
+        ax.plot(steps, mean, color=color, lw=1.0, ls=":", alpha=0.8, label=f"{label}: real steps")
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_ylabel("mean reward per transition")
+    ax.set_xlabel(
+        "real environment steps after the initial exploration (one point per refit request)\n"
+        "mean over seeds, band: 95% bootstrap interval",
+        fontsize=8,
+    )
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
 
 
 def _draw_segments(
@@ -710,6 +803,18 @@ def write_report(study: Study, places: Places) -> str:
         title = f"{study.name}: {task} — {n_seeds} runs with data over {len(by_label)} methods"
         plot_task(task, by_label, figure, title)
         parts += ["", f"## {task}", "", f"![learning curves on {task}]({figure.name})"]
+        model_figure = out / f"model-reward-{_slug(task)}.png"
+        model_title = f"{study.name}: {task} — reward the model shows the learner"
+        if plot_model_rewards(by_label, model_figure, model_title):
+            parts += [
+                "",
+                (
+                    "Mean reward of the imagined transitions at each refit (solid) and of the "
+                    "real steps since the refit before (dotted):"
+                ),
+                "",
+                f"![imagined and real reward on {task}]({model_figure.name})",
+            ]
     parts += [
         "",
         "## Return and success at fixed budgets",
