@@ -4,6 +4,7 @@ smoke study against the real CLI and a real hotgpd that is killed and resumed.""
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import os
 import shlex
@@ -495,6 +496,68 @@ def test_model_reward_figure_aligns_seeds_by_the_requested_step(tmp_path: Path) 
     model_free.refit_steps = np.zeros(0, dtype=np.int64)
     assert not plot_model_rewards({"sac": [model_free]}, tmp_path / "none.png", "t")
     assert not (tmp_path / "none.png").exists()
+
+
+def test_comparisons_give_the_pairwise_probability_and_say_what_the_interval_separates(
+    tmp_path: Path,
+) -> None:
+    from hotgp.report import comparisons_table, improvement_probability, read_run
+
+    def share_of_wins(x: list[float], y: list[float]) -> float:
+        """Oracle: the share of (x, y) pairs where x wins, ties counting half."""
+        wins = sum(1.0 if a > b else 0.5 if a == b else 0.0 for a in x for b in y)
+        return wins / (len(x) * len(y))
+
+    def exact_rank_p(x: list[float], y: list[float]) -> float:
+        """Oracle: two-sided permutation p of the U statistic over every relabelling."""
+        pooled = x + y
+
+        def u(idx: tuple[int, ...]) -> float:
+            a = [pooled[i] for i in idx]
+            b = [pooled[i] for i in range(len(pooled)) if i not in idx]
+            return share_of_wins(a, b) - 0.5
+
+        seen = abs(u(tuple(range(len(x)))))
+        splits = list(itertools.combinations(range(len(pooled)), len(x)))
+        return sum(abs(u(c)) >= seen - 1e-12 for c in splits) / len(splits)
+
+    x, y = [3.0, 4.0, 5.0, 6.0], [1.0, 2.0, 4.0]
+    p, lo, hi = improvement_probability(np.array(x), np.array(y))
+    assert p == pytest.approx(share_of_wins(x, y))
+    assert 0.0 <= lo < p < hi <= 1.0
+
+    finals = {
+        "hot-gp": [10.0, 11.0, 12.0, 10.2, 11.2],
+        "far-below": [0.0, 1.0, 2.0, 0.5, 1.5],
+        "far-above": [20.0, 21.0],
+        "overlapping": [10.5, 11.5, 9.5],
+        "one-seed": [0.0],
+    }
+    grouped: dict[str, dict[str, list[Any]]] = {"t": {}}
+    for label, values in finals.items():
+        for seed, value in enumerate(values):
+            path = tmp_path / label / f"seed{seed}"
+            _fake_run(path, [0.0, value / 2, value], True)
+            grouped["t"].setdefault(label, []).append(read_run(path, "t", label, seed))
+    table = comparisons_table(grouped, [100, 200], "hot-gp")
+    rows = {(r[1], r[3]): r for r in table.csv_rows}
+    assert {other for _, other in rows} == {"far-below", "far-above", "overlapping"}
+    for other, verdict in [
+        ("far-below", "yes (higher)"),  # 5 vs 5 apart: rank p = 2/252
+        ("far-above", "interval only (lower; too few seeds)"),  # 5 vs 2: p = 2/21
+        ("overlapping", "no"),
+    ]:
+        mine, theirs = finals["hot-gp"], finals[other]
+        p, lo, hi, got, rank_p = rows[(200, other)][6:]
+        assert p == pytest.approx(share_of_wins(mine, theirs))
+        assert rank_p == pytest.approx(exact_rank_p(mine, theirs))
+        assert got == verdict
+    assert rows[(200, "far-below")][6:9] == [1.0, 1.0, 1.0]
+    assert rows[(200, "far-below")][10] == pytest.approx(2 / 252)
+    assert rows[(200, "far-above")][6:9] == [0.0, 0.0, 0.0]
+    _, lo, hi = rows[(200, "overlapping")][6:9]
+    assert lo < 0.5 < hi
+    assert rows[(100, "far-below")][4:6] == [5, 5]
 
 
 def test_runs_table_names_each_runs_server_build() -> None:

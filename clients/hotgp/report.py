@@ -18,6 +18,10 @@ mid-study and on a machine that only has the committed files. It writes into
   evaluation). Per method: the seeds counted, their mean, and the interquartile mean with
   its 95% stratified-bootstrap interval from ``rliable``. A run enters a budget once it has
   reached it, with its last evaluation at or before it; the others are named.
+* ``comparisons.md``/``.csv``: the spec's first method against each other one at every
+  budget: the probability of improvement P(X > Y) of their returns with its 95%
+  stratified-bootstrap interval (rliable), a rank-test p-value (scipy), and whether
+  the two are separated (the interval excludes 1/2 and p < 0.05).
 * ``runtime.md``/``.csv``: seconds per real step of every method, split by phase, from the
   finished runs' ``summary.json`` (``timings_per_step``).
 * ``runs.md``/``.csv``: every run's state, last step, source and the commit it ran at.
@@ -574,6 +578,26 @@ class Table:
         return _csv(self.csv_header, self.csv_rows)
 
 
+def _budget_points(
+    by_label: Mapping[str, Sequence[RunData]], budgets: Sequence[int] | None
+) -> tuple[list[int | None], int | None]:
+    """A task's budgets (None: each run's final evaluation) and the budget that is also
+    every finished run's last step, if there is one (then no separate final row)."""
+    all_runs = [r for rs in by_label.values() for r in rs]
+    points: list[int | None] = list(budgets or default_budgets(all_runs))
+    finals = {r.last_step for r in all_runs if r.state == "finished"}
+    final_budget = next(iter(finals)) if len(finals) == 1 else None
+    if final_budget not in points:
+        points.append(None)
+    return points, final_budget
+
+
+def _pick(runs: Sequence[RunData], budget: int | None) -> list[tuple[RunData, tuple[float, float]]]:
+    """The runs that count at ``budget`` (None: finished runs), with (return, success)."""
+    got = [(r, r.final() if budget is None else r.at(budget)) for r in runs]
+    return [(r, v) for r, v in got if v is not None]
+
+
 def returns_table(
     grouped: Mapping[str, Mapping[str, Sequence[RunData]]], budgets: Sequence[int] | None
 ) -> Table:
@@ -608,18 +632,9 @@ def returns_table(
         ],
     )
     for task, by_label in grouped.items():
-        all_runs = [r for rs in by_label.values() for r in rs]
-        points: list[int | None] = list(budgets or default_budgets(all_runs))
-        finals = {r.last_step for r in all_runs if r.state == "finished"}
-        # When every finished run ended at one of the budgets, that row is the final one.
-        final_budget = next(iter(finals)) if len(finals) == 1 else None
-        if final_budget not in points:
-            points.append(None)
+        points, final_budget = _budget_points(by_label, budgets)
         for budget in points:
-            picked: dict[str, list[tuple[RunData, tuple[float, float]]]] = {}
-            for label, runs in by_label.items():
-                got = [(r, r.final() if budget is None else r.at(budget)) for r in runs]
-                picked[label] = [(r, v) for r, v in got if v is not None]
+            picked = {label: _pick(runs, budget) for label, runs in by_label.items()}
             rets = {lb: np.array([v[0] for _, v in p]) for lb, p in picked.items()}
             succ = {
                 lb: np.array([v[1] for _, v in p if math.isfinite(v[1])])
@@ -664,6 +679,93 @@ def returns_table(
                         *(s_iqm or (None, None, None)),
                         left,
                     ]
+                )
+    return table
+
+
+def improvement_probability(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """P(X > Y) of two methods' scores (a random seed of X beats a random seed of Y, ties
+    count half) with its 95% stratified-bootstrap interval (rliable, seeds resampled
+    within each method)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    def prob(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.array([metrics.probability_of_improvement(a, b)])
+
+    # Like the IQM's bootstrap, this one draws from numpy's global RNG.
+    with _seeded_global_numpy(REPORT_SEED):
+        point, interval = rly.get_interval_estimates(
+            {"pair": [x.reshape(-1, 1), y.reshape(-1, 1)]}, prob, reps=IQM_REPS
+        )
+    return float(point["pair"][0]), float(interval["pair"][0][0]), float(interval["pair"][1][0])
+
+
+def rank_test_p(x: np.ndarray, y: np.ndarray) -> float:
+    """Two-sided Mann-Whitney U p-value of two methods' scores (scipy; exact for small
+    samples without ties). With few seeds the bootstrap interval above collapses to
+    [1, 1] whenever every seed of one method beats every seed of the other; this says how
+    often that happens by chance (1/3 at 2 vs 2 seeds, 1/10 at 3 vs 3, 1/126 at 5 vs 5)."""
+    from scipy.stats import mannwhitneyu
+
+    return float(mannwhitneyu(x, y, alternative="two-sided").pvalue)
+
+
+def comparisons_table(
+    grouped: Mapping[str, Mapping[str, Sequence[RunData]]],
+    budgets: Sequence[int] | None,
+    reference: str | None,
+) -> Table:
+    """The reference method (the spec's first) against each other method with at least
+    two seeds at a budget: P(reference's return > theirs) with its interval, a rank-test p, and
+    whether they are separated there (the interval excludes 1/2 and p < 0.05)."""
+    table = Table(
+        header=["task", "budget", "comparison", "n", "P(return higher) [95% CI]", "separated"]
+        + ["rank-test p"],
+        csv_header=["task", "budget", "reference", "other", "n_reference", "n_other"]
+        + ["p_higher", "p_lo", "p_hi", "separated", "rank_test_p"],
+    )
+    for task, by_label in grouped.items():
+        if reference is None or reference not in by_label:
+            continue
+        points, final_budget = _budget_points(by_label, budgets)
+        for budget in points:
+            mine = np.array([v[0] for _, v in _pick(by_label[reference], budget)])
+            for label, runs in by_label.items():
+                theirs = np.array([v[0] for _, v in _pick(runs, budget)])
+                if label == reference or len(mine) < 2 or len(theirs) < 2:
+                    continue
+                p, lo, hi = improvement_probability(mine, theirs)
+                rank_p = rank_test_p(mine, theirs)
+                side = "higher" if lo > 0.5 else "lower" if hi < 0.5 else None
+                verdict = (
+                    "no"
+                    if side is None
+                    else f"yes ({side})"
+                    if rank_p < 0.05
+                    else f"interval only ({side}; too few seeds)"
+                )
+                shown = (
+                    "final"
+                    if budget is None
+                    else f"{budget} (final)"
+                    if budget == final_budget
+                    else str(budget)
+                )
+                table.rows.append(
+                    [
+                        task,
+                        shown,
+                        f"{reference} vs {label}",
+                        f"{len(mine)} vs {len(theirs)}",
+                        _interval((p, lo, hi), 2),
+                        verdict,
+                        f"{rank_p:.3f}",
+                    ]
+                )
+                table.csv_rows.append(
+                    [task, "final" if budget is None else budget, reference, label]
+                    + [len(mine), len(theirs), p, lo, hi, verdict, rank_p]
                 )
     return table
 
@@ -796,6 +898,8 @@ def write_report(study: Study, places: Places) -> str:
         )
         parts += ["", note]
     returns = returns_table(grouped, study.budgets)
+    reference = study.runs[0].label if study.runs else None
+    comparisons = comparisons_table(grouped, study.budgets, reference)
     runtime = runtime_table(grouped)
     for task, by_label in grouped.items():
         figure = out / f"curves-{_slug(task)}.png"
@@ -828,6 +932,23 @@ def write_report(study: Study, places: Places) -> str:
         "",
         returns.markdown(),
         "",
+        f"## {reference} against each other method",
+        "",
+        (
+            f"P(return higher): the probability that a random seed of {reference} ends a "
+            "budget with a higher return than a random seed of the other method (ties count "
+            "half; 0.5 = no difference), with its 95% stratified-bootstrap interval "
+            f"(rliable, {IQM_REPS} replications). Separated: the interval excludes 0.5 and the "
+            "rank-test p is below 0.05. "
+            "Only methods with at least two seeds at the budget are compared. With few "
+            "seeds the interval collapses to [1, 1] (or [0, 0]) whenever every seed of one "
+            "method beats every seed of the other, so read it with the rank-test p: the "
+            "two-sided Mann-Whitney U p-value (scipy), which cannot go below 1/3 at 2 vs 2 "
+            "seeds, 1/10 at 3 vs 3 and 1/126 at 5 vs 5."
+        ),
+        "",
+        comparisons.markdown() if comparisons.rows else "(fewer than two seeds on one side)",
+        "",
         "## Runtime (milliseconds per real step)",
         "",
         (
@@ -847,6 +968,7 @@ def write_report(study: Study, places: Places) -> str:
     (out / "report.md").write_text(text)
     for name, table in (
         ("returns", returns),
+        ("comparisons", comparisons),
         ("runtime", runtime),
         ("runs", runs_table(runs, root)),
     ):
