@@ -663,3 +663,18 @@ def test_smoke_study_killed_and_resumed_then_reported(tmp_path: Path) -> None:
     assert float(runtime["hot-gp"]["fit_seconds_per_step"]) > 0
     assert float(runtime["sac"]["seconds_per_real_step"]) > 0
     assert "| sparse-reacher | hot-gp | 200 (final) | 1 |" in done.stdout
+
+
+def test_the_curve_legend_names_partial_seeds_and_counts_the_unstarted() -> None:
+    from hotgp.report import RunData, _unfinished
+
+    def run(seed: int, state: str, steps: list[int]) -> RunData:
+        return RunData("t", "m", seed, state, steps=np.array(steps, dtype=np.int64))
+
+    done = run(0, "finished", [0, 100])
+    assert _unfinished([done]) == ""
+    runs = [done, run(1, "partial", [0, 50]), run(2, "failed", [0]), run(3, "not started", [])]
+    runs.append(run(4, "not started", []))
+    assert _unfinished(runs) == (
+        "; not finished: s1 (partial, at 50), s2 (failed, at 0), 2 not started"
+    )

@@ -404,6 +404,14 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", text)
 
 
+def _unfinished(runs: Sequence[RunData]) -> str:
+    """``; not finished: s1 (partial, at 15000), 3 not started`` (empty when all are)."""
+    partial = [r.describe() for r in runs if r.state not in ("finished", "not started")]
+    waiting = sum(r.state == "not started" for r in runs)
+    parts = partial + ([f"{waiting} not started"] if waiting else [])
+    return f"; not finished: {', '.join(parts)}" if parts else ""
+
+
 def plot_task(task: str, by_label: Mapping[str, Sequence[RunData]], path: Path, title: str) -> None:
     """The task's learning curves (return, and success where recorded) per method."""
     import matplotlib
@@ -415,7 +423,12 @@ def plot_task(task: str, by_label: Mapping[str, Sequence[RunData]], path: Path, 
     has_success = any(np.isfinite(r.successes).any() for rs in with_data.values() for r in rs)
     metrics = ["return", "success"] if has_success else ["return"]
     fig, axes = plt.subplots(
-        len(metrics), 1, figsize=(8, 3.6 * len(metrics) + 0.6), sharex=True, squeeze=False
+        len(metrics),
+        1,
+        figsize=(8, 3.6 * len(metrics) + 0.4 + 0.15 * len(with_data)),
+        sharex=True,
+        squeeze=False,
+        layout="constrained",
     )
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for row, metric in enumerate(metrics):
@@ -432,15 +445,13 @@ def plot_task(task: str, by_label: Mapping[str, Sequence[RunData]], path: Path, 
             if row == 0:
                 everyone = by_label[label]
                 count = f"n={full}" if full == len(everyone) else f"n={full} of {len(everyone)}"
-                missing = [r.describe() for r in everyone if r.state != "finished"]
-                legend = f"{label} ({count}" + (
-                    f"; not finished: {', '.join(missing)})" if missing else ")"
-                )
+                legend = f"{label} ({count}{_unfinished(everyone)})"
                 ax.plot([], [], color=color, lw=1.8, label=legend)
         ax.set_ylabel("evaluation return" if metric == "return" else "evaluation success rate")
         ax.grid(alpha=0.3)
     if any(with_data.values()):
-        axes[0, 0].legend(fontsize=7, loc="best")
+        # Below the axes, so that it never hides a curve.
+        fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside lower center", fontsize=7)
     else:
         axes[0, 0].text(0.5, 0.5, "no evaluations yet", ha="center", transform=axes[0, 0].transAxes)
     axes[0, 0].set_title(title, fontsize=10)
@@ -455,7 +466,6 @@ def plot_task(task: str, by_label: Mapping[str, Sequence[RunData]], path: Path, 
         "mean over seeds, band: 95% bootstrap interval; dashed: fewer seeds (n marked)",
         fontsize=8,
     )
-    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
