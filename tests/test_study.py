@@ -68,15 +68,20 @@ def test_every_shipped_spec_validates() -> None:
         study = load_study(path)
         assert study.runs, path
     main = load_study(REPO_ROOT / "studies" / "sparse-reacher-main.toml")
-    assert len(main.runs) == 6 * 5
-    assert {r.method for r in main.runs} == {
+    assert len(main.runs) == 8 * 5
+    assert {r.label for r in main.runs} == {
         "hot-gp",
         "mbpo",
         "optimistic-mbpo",
         "sample",
         "mean",
         "sac",
+        "mbpo-bnll",
+        "optimistic-mbpo-bnll",
     }
+    # The β-NLL arms change only the ensemble's loss.
+    bnll = [r for r in main.runs if r.variant == "bnll"]
+    assert bnll and all(r.model_sets == ("ensemble.mlp.nll_beta=0.5",) for r in bnll)
     ablations = load_study(REPO_ROOT / "studies" / "sparse-reacher-ablations.toml")
     no_coreg = [r for r in ablations.runs if r.variant == "no-coreg"]
     assert no_coreg and all('gp.mixer="identity"' in r.model_sets for r in no_coreg)
