@@ -37,6 +37,8 @@ from hotgp.config import resolve
 from hotgp.train import model_config
 from scipy.stats import mannwhitneyu, norm
 
+from hotgp_bench.metrics import gaussian_nll
+
 ROOT = Path(__file__).resolve().parents[2]
 GOAL = 0.5  # a sparse-reward step counts as a goal step above this
 # (label, method whose model config is sent, ModelConfig overrides)
@@ -97,9 +99,7 @@ def score(mean: np.ndarray, cov: np.ndarray, test: dict[str, np.ndarray]) -> dic
 
     return {
         "reward_rmse": float(np.sqrt(np.mean((r - mu_r) ** 2))),
-        "reward_nll": float(
-            np.mean(0.5 * ((r - mu_r) / sd_r) ** 2 + np.log(sd_r) + 0.5 * np.log(2 * np.pi))
-        ),
+        "reward_nll": float(gaussian_nll(r[:, None], mu_r[:, None], cov[:, -1:, -1:]).mean()),
         "state_rmse_over_zero": float(ds_err / ds_zero),
         "goal_steps": part(goal),
         "other_steps": part(~goal),
@@ -132,7 +132,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("run_dirs", type=Path, nargs="*", help="model-based training run directories")
     ap.add_argument("--n-test", type=int, default=1000, help="held-out: the last N transitions")
-    ap.add_argument("--seed", type=int, default=0, help="model seed of both fits")
+    ap.add_argument("--seed", type=int, default=0, help="model seed of every fit")
     ap.add_argument("--tool", type=Path, default=ROOT / "target" / "release" / "hotgp-tool")
     ap.add_argument("--out", type=Path, help="also write the results as JSON here")
     ap.add_argument("--table", type=Path, help="only print the table of a saved --out JSON")
@@ -160,7 +160,7 @@ def main() -> None:
             cfg = model_config(resolve(task, method, seed=args.seed), overrides)
             pred, _ = compare.fit_rust(train, test, args.seed, args.tool, cfg)
             report = pred.extra["report"]["mean"]
-            epochs = next(iter(report.values()))["epochs"]  # {"Mlp"|"Ensemble": {...}}
+            epochs = next(iter(report.values()))["epochs"]  # {"mlp" | "ensemble": {...}}
             row[name] = {
                 "fit_seconds": pred.fit_seconds,
                 "epochs": epochs,
