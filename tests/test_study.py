@@ -82,6 +82,14 @@ def test_every_shipped_spec_validates() -> None:
     # The β-NLL arms change only the ensemble's loss.
     bnll = [r for r in main.runs if r.variant == "bnll"]
     assert bnll and all(r.model_sets == ("ensemble.mlp.nll_beta=0.5",) for r in bnll)
+    # The report also compares each β-NLL arm with its plain twin and each optimistic
+    # arm with its greedy one.
+    assert set(main.comparisons) >= {
+        ("mbpo-bnll", "mbpo"),
+        ("optimistic-mbpo-bnll", "optimistic-mbpo"),
+        ("optimistic-mbpo", "mbpo"),
+        ("optimistic-mbpo-bnll", "mbpo-bnll"),
+    }
     ablations = load_study(REPO_ROOT / "studies" / "sparse-reacher-ablations.toml")
     no_coreg = [r for r in ablations.runs if r.variant == "no-coreg"]
     assert no_coreg and all('gp.mixer="identity"' in r.model_sets for r in no_coreg)
@@ -144,6 +152,34 @@ set = { no_such_key = 1 }
         "unknown config key 'no_such_key'",
     ):
         assert needle in text, (needle, text)
+
+
+@pytest.mark.parametrize(
+    ("value", "needle"),
+    [
+        ('[["sac", "no-such-arm"]]', "['no-such-arm'] not an arm of this study"),
+        ('[["sac", "sac"]]', "compares an arm with itself"),
+        ('[["sac"]]', "must be a list of [label, label] pairs"),
+        ('"sac"', "must be a list of [label, label] pairs"),
+    ],
+)
+def test_spec_comparisons_must_name_two_different_arms(
+    tmp_path: Path, value: str, needle: str
+) -> None:
+    spec = _spec(
+        tmp_path,
+        f'name = "c"\ncomparisons = {value}\n[[grid]]\ntasks = ["reacher"]\n'
+        'methods = ["sac", "hot-gp"]\nseeds = [0]\n',
+    )
+    with pytest.raises(SpecError) as info:
+        load_study(spec)
+    assert needle in str(info.value)
+    good = _spec(
+        tmp_path,
+        'name = "c"\ncomparisons = [["sac", "hot-gp"]]\n[[grid]]\ntasks = ["reacher"]\n'
+        'methods = ["sac", "hot-gp"]\nseeds = [0]\n',
+    )
+    assert load_study(good).comparisons == (("sac", "hot-gp"),)
 
 
 def test_variants_name_runs_and_merge_overrides(tmp_path: Path) -> None:
@@ -563,6 +599,22 @@ def test_comparisons_give_the_pairwise_probability_and_say_what_the_interval_sep
     _, lo, hi = rows[(200, "overlapping")][6:9]
     assert lo < 0.5 < hi
     assert rows[(100, "far-below")][4:6] == [5, 5]
+
+    # Extra pairs come after the reference's rows, first method against second; a pair
+    # that repeats a reference row, or names a label with no runs, adds nothing.
+    extra = [("overlapping", "far-below"), ("hot-gp", "far-below"), ("far-above", "gone")]
+    table = comparisons_table(grouped, [100, 200], "hot-gp", extra)
+    extra_rows = [r for r in table.csv_rows if r[2] != "hot-gp"]
+    assert [(r[1], r[2], r[3]) for r in extra_rows] == [
+        (100, "overlapping", "far-below"),
+        (200, "overlapping", "far-below"),
+    ]
+    mine, theirs = finals["overlapping"], finals["far-below"]
+    p, _, _, verdict, rank_p = extra_rows[1][6:]
+    assert p == pytest.approx(share_of_wins(mine, theirs)) and p == 1.0
+    assert rank_p == pytest.approx(exact_rank_p(mine, theirs))  # 3 vs 5 apart: 2/56
+    assert verdict == "yes (higher)"
+    assert len(table.csv_rows) == len(rows) + 2
 
 
 def test_runs_table_names_each_runs_server_build() -> None:

@@ -725,10 +725,12 @@ def comparisons_table(
     grouped: Mapping[str, Mapping[str, Sequence[RunData]]],
     budgets: Sequence[int] | None,
     reference: str | None,
+    extra: Sequence[tuple[str, str]] = (),
 ) -> Table:
-    """The reference method (the spec's first) against each other method with at least
-    two seeds at a budget: P(reference's return > theirs) with its interval, a rank-test p, and
-    whether they are separated there (the interval excludes 1/2 and p < 0.05)."""
+    """The reference method (the spec's first) against each other method, then each pair
+    of ``extra`` (first against second), wherever both have at least two seeds at a budget:
+    P(first's return > second's) with its interval, a rank-test p, and whether they are
+    separated there (the interval excludes 1/2 and p < 0.05)."""
     table = Table(
         header=["task", "budget", "comparison", "n", "P(return higher) [95% CI]", "separated"]
         + ["rank-test p"],
@@ -736,14 +738,19 @@ def comparisons_table(
         + ["p_higher", "p_lo", "p_hi", "separated", "rank_test_p"],
     )
     for task, by_label in grouped.items():
-        if reference is None or reference not in by_label:
-            continue
+        pairs: list[tuple[str, str]] = (
+            [(reference, label) for label in by_label]
+            if reference is not None and reference in by_label
+            else []
+        )
+        pairs += [p for p in extra if p not in pairs]
+        pairs = [(a, b) for a, b in pairs if a != b and a in by_label and b in by_label]
         points, final_budget = _budget_points(by_label, budgets)
         for budget in points:
-            mine = np.array([v[0] for _, v in _pick(by_label[reference], budget)])
-            for label, runs in by_label.items():
-                theirs = np.array([v[0] for _, v in _pick(runs, budget)])
-                if label == reference or len(mine) < 2 or len(theirs) < 2:
+            for first, label in pairs:
+                mine = np.array([v[0] for _, v in _pick(by_label[first], budget)])
+                theirs = np.array([v[0] for _, v in _pick(by_label[label], budget)])
+                if len(mine) < 2 or len(theirs) < 2:
                     continue
                 p, lo, hi = improvement_probability(mine, theirs)
                 rank_p = rank_test_p(mine, theirs)
@@ -766,7 +773,7 @@ def comparisons_table(
                     [
                         task,
                         shown,
-                        f"{reference} vs {label}",
+                        f"{first} vs {label}",
                         f"{len(mine)} vs {len(theirs)}",
                         _interval((p, lo, hi), 2),
                         verdict,
@@ -774,7 +781,7 @@ def comparisons_table(
                     ]
                 )
                 table.csv_rows.append(
-                    [task, "final" if budget is None else budget, reference, label]
+                    [task, "final" if budget is None else budget, first, label]
                     + [len(mine), len(theirs), p, lo, hi, verdict, rank_p]
                 )
     return table
@@ -909,7 +916,7 @@ def write_report(study: Study, places: Places) -> str:
         parts += ["", note]
     returns = returns_table(grouped, study.budgets)
     reference = study.runs[0].label if study.runs else None
-    comparisons = comparisons_table(grouped, study.budgets, reference)
+    comparisons = comparisons_table(grouped, study.budgets, reference, study.comparisons)
     runtime = runtime_table(grouped)
     for task, by_label in grouped.items():
         figure = out / f"curves-{_slug(task)}.png"
@@ -942,11 +949,12 @@ def write_report(study: Study, places: Places) -> str:
         "",
         returns.markdown(),
         "",
-        f"## {reference} against each other method",
+        f"## {reference} against each other method"
+        + (", and the spec's other pairs" if study.comparisons else ""),
         "",
         (
-            f"P(return higher): the probability that a random seed of {reference} ends a "
-            "budget with a higher return than a random seed of the other method (ties count "
+            "P(return higher): the probability that a random seed of the first method ends a "
+            "budget with a higher return than a random seed of the second (ties count "
             "half; 0.5 = no difference), with its 95% stratified-bootstrap interval "
             f"(rliable, {IQM_REPS} replications). Separated: the interval excludes 0.5 and the "
             "rank-test p is below 0.05. "

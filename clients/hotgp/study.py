@@ -10,6 +10,8 @@ A spec (TOML) names the study and lists one or more grids::
     description = "what the study is for"
     jobs = 2                              # runs at a time (--jobs overrides)
     budgets = [5000, 10000, 20000]        # optional: real steps for the report's table
+    comparisons = [["mbpo-bnll", "mbpo"]] # optional: pairs the report compares besides
+                                          # the first method against each other one
 
     [defaults]                            # TrainConfig overrides of every run (--set)
     total_steps = 20000
@@ -81,7 +83,8 @@ from pathlib import Path
 from typing import IO, Any, TextIO
 
 SPEC_KEYS = frozenset(
-    {"name", "description", "jobs", "budgets", "defaults", "model_defaults", "grid"}
+    {"name", "description", "jobs", "budgets", "comparisons", "defaults", "model_defaults"}
+    | {"grid"}
 )
 GRID_KEYS = frozenset({"tasks", "methods", "seeds", "variant", "set", "model_set", "from"})
 RESERVED_SETS = frozenset({"task", "method", "seed"})
@@ -153,6 +156,9 @@ class Study:
     budgets: tuple[int, ...] | None = None
     homes: tuple[Study, ...] = ()
     """The studies whose runs this one borrows."""
+    comparisons: tuple[tuple[str, str], ...] = ()
+    """Pairs of arm labels the report compares (first against second), besides the first
+    method against each other one."""
 
     @property
     def own_runs(self) -> tuple[Run, ...]:
@@ -360,6 +366,7 @@ def load_study(path: str | Path, _within: tuple[Path, ...] = ()) -> Study:
                 continue
             seen[run.run_id] = where
             runs.append(run)
+    comparisons = _comparisons(raw.get("comparisons", []), {r.label for r in runs}, errors)
     if errors:
         raise SpecError(_errors(path, _dedupe(errors)))
     # Seed-major order: every method's seed 0 runs before any seed 1, so a study that stops
@@ -373,7 +380,31 @@ def load_study(path: str | Path, _within: tuple[Path, ...] = ()) -> Study:
         jobs=jobs,
         budgets=tuple(sorted(set(budgets))) if budgets else None,
         homes=tuple(homes.values()),
+        comparisons=comparisons,
     )
+
+
+def _comparisons(value: Any, labels: set[str], errors: list[str]) -> tuple[tuple[str, str], ...]:
+    """The spec's ``comparisons``: pairs of two different arm labels of this study."""
+    if not isinstance(value, list) or not all(
+        isinstance(p, list) and len(p) == 2 and _str_list(p) for p in value
+    ):
+        errors.append(
+            f"'comparisons' must be a list of [label, label] pairs of strings, got {value!r}"
+        )
+        return ()
+    pairs: list[tuple[str, str]] = []
+    for a, b in value:
+        unknown = [x for x in (a, b) if x not in labels]
+        if unknown:
+            errors.append(
+                f"'comparisons': {unknown} not an arm of this study; arms: {sorted(labels)}"
+            )
+        elif a == b:
+            errors.append(f"'comparisons': [{a!r}, {b!r}] compares an arm with itself")
+        else:
+            pairs.append((a, b))
+    return tuple(pairs)
 
 
 def _home_study(
