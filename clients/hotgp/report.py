@@ -738,13 +738,11 @@ def comparisons_table(
         + ["p_higher", "p_lo", "p_hi", "separated", "rank_test_p"],
     )
     for task, by_label in grouped.items():
-        pairs: list[tuple[str, str]] = (
-            [(reference, label) for label in by_label]
-            if reference is not None and reference in by_label
-            else []
-        )
-        pairs += [p for p in extra if p not in pairs]
-        pairs = [(a, b) for a, b in pairs if a != b and a in by_label and b in by_label]
+        pairs: list[tuple[str, str]] = []
+        if reference is not None and reference in by_label:
+            pairs = [(reference, label) for label in by_label]
+        pairs += [(a, b) for a, b in extra if a in by_label and b in by_label]
+        pairs = list(dict.fromkeys((a, b) for a, b in pairs if a != b))  # in order, once
         points, final_budget = _budget_points(by_label, budgets)
         for budget in points:
             for first, label in pairs:

@@ -83,8 +83,16 @@ from pathlib import Path
 from typing import IO, Any, TextIO
 
 SPEC_KEYS = frozenset(
-    {"name", "description", "jobs", "budgets", "comparisons", "defaults", "model_defaults"}
-    | {"grid"}
+    {
+        "name",
+        "description",
+        "jobs",
+        "budgets",
+        "comparisons",
+        "defaults",
+        "model_defaults",
+        "grid",
+    }
 )
 GRID_KEYS = frozenset({"tasks", "methods", "seeds", "variant", "set", "model_set", "from"})
 RESERVED_SETS = frozenset({"task", "method", "seed"})
@@ -386,9 +394,7 @@ def load_study(path: str | Path, _within: tuple[Path, ...] = ()) -> Study:
 
 def _comparisons(value: Any, labels: set[str], errors: list[str]) -> tuple[tuple[str, str], ...]:
     """The spec's ``comparisons``: pairs of two different arm labels of this study."""
-    if not isinstance(value, list) or not all(
-        isinstance(p, list) and len(p) == 2 and _str_list(p) for p in value
-    ):
+    if not isinstance(value, list) or not all(_str_list(p) and len(p) == 2 for p in value):
         errors.append(
             f"'comparisons' must be a list of [label, label] pairs of strings, got {value!r}"
         )
