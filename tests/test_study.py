@@ -450,6 +450,38 @@ def _fake_run(path: Path, returns: list[float], finished: bool, **summary: Any) 
         (path / "summary.json").write_text(json.dumps(summary))
 
 
+def test_committed_results_never_go_back_to_a_shorter_attempt(tmp_path: Path) -> None:
+    from hotgp.study import sync_results
+
+    spec = """
+name = "made-up"
+[defaults]
+total_steps = 1000
+[[grid]]
+tasks = ["sparse-reacher"]
+methods = ["hot-gp"]
+seeds = [0]
+"""
+    study = load_study(_spec(tmp_path, spec))
+    places = Places.of(study, tmp_path / "study", tmp_path / "results", tmp_path / "report")
+    run = study.runs[0]
+    live, committed = places.run_dir(run), places.result_dir(run)
+    _fake_run(committed, [0, 1, 2, 3], False)  # partial, at step 300
+    # A rerun from scratch that has only its first evaluation: the committed copy stays.
+    _fake_run(live, [0], False)
+    (live / "config.json").write_text("{}")
+    assert sync_results(study, places) == 0
+    assert len((committed / "metrics.csv").read_text().splitlines()) == 5
+    assert (committed / "config.json").read_text() != "{}"
+    # Once the rerun gets further it replaces the committed copy.
+    for i in (1, 2, 3, 4):
+        with (live / "metrics.csv").open("a") as f:
+            f.write(f"{100 * i},{i},0.0,1.0,{i}\n")
+    assert sync_results(study, places) >= 2
+    assert (committed / "metrics.csv").read_text() == (live / "metrics.csv").read_text()
+    assert (committed / "config.json").read_text() == "{}"
+
+
 def test_report_merges_places_and_names_unfinished_seeds(tmp_path: Path) -> None:
     spec = _spec(
         tmp_path,

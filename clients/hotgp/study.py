@@ -611,12 +611,15 @@ def sync_results(study: Study, places: Places) -> int:
     """Copy every run's small files to the committed results folder; returns files copied.
 
     A run without ``summary.json`` is copied as it is (partial), except over a copy that
-    has one: a finished result is never replaced by an unfinished attempt.
+    has one or that got further: committed results never go back, so a rerun from scratch
+    (or a failed start) leaves the committed copy alone until it passes it.
     """
     copied = 0
     for run in study.runs:
         src, dst = places.run_dir(run), places.result_dir(run)
         if not src.is_dir() or (is_finished(dst) and not is_finished(src)):
+            continue
+        if steps_done(run, src) < steps_done(run, dst):
             continue
         for name in SMALL_FILES:
             copied += _copy_if_changed(src / name, dst / name)
