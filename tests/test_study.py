@@ -767,3 +767,33 @@ def test_the_curve_legend_names_partial_seeds_and_counts_the_unstarted() -> None
     assert _unfinished(runs) == (
         "; not finished: s1 (partial, at 50), s2 (failed, at 0), 2 not started"
     )
+
+
+def test_imagined_table_is_the_mean_lift_over_refits_per_seed(tmp_path: Path) -> None:
+    from hotgp.report import imagined_table, read_run
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    head = "step,model/requested_at_step,model/imagined_reward_mean,model/real_reward_mean"
+    # Two refits, imagined - start = 0.3 - 0.1 and 0.1 - 0.3 (mean 0), and a row that does
+    # not parse, which is dropped.
+    rows = ["10,0,0.3,0.9,0.1", "510,500,0.1,0.8,0.3", "1010,1000,x,0.7,0.2"]
+    (run_dir / "refits.csv").write_text(
+        head + ",model/start_reward_mean\n" + "\n".join(rows) + "\n"
+    )
+    optimistic = read_run(run_dir, "t", "hot-gp", 0)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "refits.csv").write_text(head + ",model/start_reward_mean\n10,0,0.05,0.9,0.25\n")
+    greedy = read_run(other, "t", "hot-gp", 1)
+    # An old refits.csv without the start-state column: no lift, not a zero.
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "refits.csv").write_text(head + "\n10,0,0.5,0.9\n")
+    no_start = read_run(old, "t", "mean", 0)
+    assert np.isnan(no_start.start_reward).all() and len(no_start.imagined_reward) == 1
+
+    table = imagined_table({"t": {"hot-gp": [optimistic, greedy], "mean": [no_start]}})
+    assert table.rows == [["t", "hot-gp", "2", "-0.1000", "s0 +0.0000, s1 -0.2000"]]
+    assert [row[:4] for row in table.csv_rows] == [["t", "hot-gp", 0, 2], ["t", "hot-gp", 1, 1]]
+    assert table.csv_rows[1][4] == pytest.approx(-0.2)

@@ -22,6 +22,9 @@ mid-study and on a machine that only has the committed files. It writes into
   budget: the probability of improvement P(X > Y) of their returns with its 95%
   stratified-bootstrap interval (rliable), a rank-test p-value (scipy), and whether
   the two are separated (the interval excludes 1/2 and p < 0.05).
+* ``imagined.md``/``.csv``: per model-based method, how far the reward of its imagined
+  transitions sits above that of their start states (mean over refits, per seed): the
+  lift optimism gives the reward the learner is shown, which greedy methods lack.
 * ``runtime.md``/``.csv``: seconds per real step of every method, split by phase, from the
   finished runs' ``summary.json`` (``timings_per_step``).
 * ``runs.md``/``.csv``: every run's state, last step, source and the commit it ran at.
@@ -82,6 +85,9 @@ class RunData:
     """Mean reward of each refit's imagined transitions."""
     real_reward: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """Mean reward of the real steps pushed with each refit (those since the last one)."""
+    start_reward: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Mean real reward of the transitions each refit's imagined rollouts started from
+    (NaN where ``refits.csv`` does not record it)."""
 
     @property
     def last_step(self) -> int | None:
@@ -195,14 +201,15 @@ def read_metrics(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return steps, returns, successes
 
 
-def read_refits(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(requested steps, imagined reward mean, real reward mean) per refit; rows
-    that do not parse are dropped, a missing file gives empty arrays."""
+def read_refits(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(requested steps, imagined, real and start-state reward means) per refit; rows
+    that do not parse are dropped (a missing start-state column gives NaN), a missing
+    file gives empty arrays."""
     try:
         text = path.read_text()
     except OSError:
         text = ""
-    rows: dict[int, tuple[float, float]] = {}
+    rows: dict[int, tuple[float, float, float]] = {}
     for row in csv.DictReader(io.StringIO(text)):
         try:
             # The step the refit was asked for (every refit_every steps, the same for every
@@ -211,6 +218,7 @@ def read_refits(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             rows[step] = (
                 float(row["model/imagined_reward_mean"]),
                 float(row["model/real_reward_mean"]),
+                float(row.get("model/start_reward_mean") or "nan"),
             )
         except (KeyError, TypeError, ValueError):
             continue
@@ -219,6 +227,7 @@ def read_refits(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         steps,
         np.array([rows[s][0] for s in steps], dtype=float),
         np.array([rows[s][1] for s in steps], dtype=float),
+        np.array([rows[s][2] for s in steps], dtype=float),
     )
 
 
@@ -233,7 +242,7 @@ def read_run(path: Path, task: str, label: str, seed: int) -> RunData:
     else:
         state = "partial"
     steps, returns, successes = read_metrics(path / "metrics.csv")
-    refit_steps, imagined, real = read_refits(path / "refits.csv")
+    refit_steps, imagined, real, start = read_refits(path / "refits.csv")
     return RunData(
         task=task,
         label=label,
@@ -248,6 +257,7 @@ def read_run(path: Path, task: str, label: str, seed: int) -> RunData:
         refit_steps=refit_steps,
         imagined_reward=imagined,
         real_reward=real,
+        start_reward=start,
     )
 
 
@@ -785,6 +795,32 @@ def comparisons_table(
     return table
 
 
+def imagined_table(grouped: Mapping[str, Mapping[str, Sequence[RunData]]]) -> Table:
+    """Imagined minus start-state reward, mean over each seed's refits, per task × method.
+
+    Positive: the model shows the learner more reward than the real transitions its
+    rollouts start from (optimism); a greedy model sits at or below them.
+    """
+    table = Table(
+        header=["task", "method", "n", "mean over seeds", "per seed"],
+        csv_header=["task", "method", "seed", "refits", "imagined_minus_start"],
+    )
+    for task, by_label in grouped.items():
+        for label, runs in by_label.items():
+            lifts: list[tuple[int, float]] = []
+            for r in runs:
+                ok = np.isfinite(r.imagined_reward) & np.isfinite(r.start_reward)
+                if ok.any():
+                    lift = float(np.mean(r.imagined_reward[ok] - r.start_reward[ok]))
+                    lifts.append((r.seed, lift))
+                    table.csv_rows.append([task, label, r.seed, int(ok.sum()), lift])
+            if lifts:
+                per_seed = ", ".join(f"s{seed} {lift:+.4f}" for seed, lift in lifts)
+                mean = float(np.mean([lift for _, lift in lifts]))
+                table.rows.append([task, label, str(len(lifts)), f"{mean:+.4f}", per_seed])
+    return table
+
+
 def runtime_table(grouped: Mapping[str, Mapping[str, Sequence[RunData]]]) -> Table:
     """Milliseconds per real step per phase (mean over finished seeds), per task × method."""
     table = Table(
@@ -916,6 +952,7 @@ def write_report(study: Study, places: Places) -> str:
     reference = study.runs[0].label if study.runs else None
     comparisons = comparisons_table(grouped, study.budgets, reference, study.comparisons)
     runtime = runtime_table(grouped)
+    imagined = imagined_table(grouped)
     for task, by_label in grouped.items():
         figure = out / f"curves-{_slug(task)}.png"
         n_seeds = sum(len([r for r in rs if len(r.steps)]) for rs in by_label.values())
@@ -965,6 +1002,17 @@ def write_report(study: Study, places: Places) -> str:
         "",
         comparisons.markdown() if comparisons.rows else "(fewer than two seeds on one side)",
         "",
+        "## Imagined reward against the start states'",
+        "",
+        (
+            "Per model-based run, the mean over its refits of the imagined transitions' "
+            "mean reward minus that of the real transitions their rollouts started from: "
+            "what the model adds to the reward the learner is shown (optimism lifts it, a "
+            "greedy model does not)."
+        ),
+        "",
+        imagined.markdown() if imagined.rows else "(no refit records the start states)",
+        "",
         "## Runtime (milliseconds per real step)",
         "",
         (
@@ -985,6 +1033,7 @@ def write_report(study: Study, places: Places) -> str:
     for name, table in (
         ("returns", returns),
         ("comparisons", comparisons),
+        ("imagined", imagined),
         ("runtime", runtime),
         ("runs", runs_table(runs, root)),
     ):
