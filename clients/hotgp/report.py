@@ -23,8 +23,9 @@ mid-study and on a machine that only has the committed files. It writes into
   stratified-bootstrap interval (rliable), a rank-test p-value (scipy), and whether
   the two are separated (the interval excludes 1/2 and p < 0.05).
 * ``imagined.md``/``.csv``: per model-based method, how far the reward of its imagined
-  transitions sits above that of their start states (mean over refits, per seed): the
-  lift optimism gives the reward the learner is shown, which greedy methods lack.
+  transitions sits above that of the real transitions they start from (mean over refits,
+  per seed). The policy's action and the model's optimism both move it, so an optimistic
+  method is read against its greedy twin.
 * ``runtime.md``/``.csv``: seconds per real step of every method, split by phase, from the
   finished runs' ``summary.json`` (``timings_per_step``).
 * ``runs.md``/``.csv``: every run's state, last step, source and the commit it ran at.
@@ -798,8 +799,8 @@ def comparisons_table(
 def imagined_table(grouped: Mapping[str, Mapping[str, Sequence[RunData]]]) -> Table:
     """Imagined minus start-state reward, mean over each seed's refits, per task × method.
 
-    Positive: the model shows the learner more reward than the real transitions its
-    rollouts start from (optimism); a greedy model sits at or below them.
+    The current policy's action and the model's optimism both move it; the difference
+    between an optimistic method and its greedy twin is what the optimism adds.
     """
     table = Table(
         header=["task", "method", "n", "mean over seeds", "per seed"],
@@ -1007,11 +1008,11 @@ def write_report(study: Study, places: Places) -> str:
         (
             "Per model-based run, the mean over its refits of the imagined transitions' "
             "mean reward minus that of the real transitions their rollouts started from: "
-            "what the model adds to the reward the learner is shown (optimism lifts it, a "
-            "greedy model does not)."
+            "the policy's action and the model's optimism both move it, so read an "
+            "optimistic method against its greedy twin."
         ),
         "",
-        imagined.markdown() if imagined.rows else "(no refit records the start states)",
+        imagined.markdown() if imagined.rows else "(no model-based run records its start states)",
         "",
         "## Runtime (milliseconds per real step)",
         "",
