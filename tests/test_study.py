@@ -781,11 +781,11 @@ def test_imagined_table_is_the_mean_lift_over_refits_per_seed(tmp_path: Path) ->
     (run_dir / "refits.csv").write_text(
         head + ",model/start_reward_mean\n" + "\n".join(rows) + "\n"
     )
-    optimistic = read_run(run_dir, "t", "hot-gp", 0)
+    seed0 = read_run(run_dir, "t", "hot-gp", 0)
     other = tmp_path / "other"
     other.mkdir()
     (other / "refits.csv").write_text(head + ",model/start_reward_mean\n10,0,0.05,0.9,0.25\n")
-    greedy = read_run(other, "t", "hot-gp", 1)
+    seed1 = read_run(other, "t", "hot-gp", 1)
     # An old refits.csv without the start-state column: no lift, not a zero.
     old = tmp_path / "old"
     old.mkdir()
@@ -793,7 +793,7 @@ def test_imagined_table_is_the_mean_lift_over_refits_per_seed(tmp_path: Path) ->
     no_start = read_run(old, "t", "mean", 0)
     assert np.isnan(no_start.start_reward).all() and len(no_start.imagined_reward) == 1
 
-    table = imagined_table({"t": {"hot-gp": [optimistic, greedy], "mean": [no_start]}})
+    table = imagined_table({"t": {"hot-gp": [seed0, seed1], "mean": [no_start]}})
     assert table.rows == [["t", "hot-gp", "2", "-0.1000", "s0 +0.0000, s1 -0.2000"]]
     assert [row[:4] for row in table.csv_rows] == [["t", "hot-gp", 0, 2], ["t", "hot-gp", 1, 1]]
     assert table.csv_rows[1][4] == pytest.approx(-0.2)
